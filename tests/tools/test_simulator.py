@@ -103,13 +103,14 @@ def test_run_block_matches_python_twin():
     for fn in (run_block, run_block.py_func):
         q = np.random.default_rng(1).normal(0, 1e-3, model.ndof)
         qd = np.zeros(model.ndof)
+        qdd_prev = np.random.default_rng(2).normal(0, 1e-2, model.ndof)
         zi = np.zeros((nch, sens.sos.shape[0], 2))
         bufs = [np.zeros((n_out, nch)), np.zeros((n_out, model.ndof)), np.zeros((n_out, model.ndof)),
                 np.zeros((n_out, model.ndof)), np.zeros((n_out, model.e_a.shape[0], 3)), np.zeros((n_out, 6, 4))]
-        fn(n_out, sub, dt, 0.0, V, Vd, s, q, qd, *model.args(), sens.body, sens.r, sens.n, sens.pitch, sens.gain,
+        fn(n_out, sub, dt, 0.0, V, Vd, s, q, qd, qdd_prev, *model.args(), sens.body, sens.r, sens.n, sens.pitch, sens.gain,
            sens.bias,
            sens.sos, zi, noise, *bufs, True)
-        outs.append(bufs + [q, qd])
+        outs.append(bufs + [q, qd, qdd_prev])
     for a, b in zip(*outs):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
 

@@ -36,7 +36,8 @@ Wheel-rail per wheelset (travel coordinates, y_r = y - alignment, psi relative t
     lateral from the tilted normals (gravitational stiffness): -N_L (lambda + phi) + N_R (lambda - phi)
     flange: -k_f (y_r -+ clearance) beyond the clearance; lateral forces act at rail level (z = -r0)
 
-Integrator: semi-implicit (symplectic) Euler at dt = 1 / (sample_rate * substeps).
+Integrator: velocity Verlet (leapfrog with the dampers' velocity predicted at the force instant,
+see ``run_block``) at dt = 1 / (sample_rate * substeps).
 """
 
 from __future__ import annotations
@@ -333,7 +334,7 @@ def forces(
 @njit(cache=True)
 def run_block(
     n_out, sub, dt, t0, V_arr, Vd_arr, s_arr,
-    q, qd,
+    q, qd, qdd_prev,
     inv_m, mass, inertia_z, bx0, bh,
     e_a, e_b, e_G, e_par,
     w_body, w_motor, wr, w_pre,
@@ -341,12 +342,21 @@ def run_block(
     ch_body, ch_r, ch_n, ch_pitch, ch_gain, ch_bias, sos, zi, noise,
     out_sens, out_q, out_qd, out_acc, out_e, out_w, save_truth,
 ):
-    """Advance the model n_out output ticks of ``sub`` internal steps each (symplectic Euler).
+    """Advance the model n_out output ticks of ``sub`` internal steps each (velocity Verlet).
+
+    State: q at the step instants t_n, qd = the half-step velocity u_(n-1/2), qdd_prev = a_(n-1)
+    (all updated in place, so blocks chain). Per step, velocity Verlet with a predicted velocity for
+    the velocity-dependent forces (dampers, creep): v_n = u_(n-1/2) + dt/2 a_(n-1) (error O(dt^2)),
+    a_n = F(q_n, v_n) / m, u_(n+1/2) = u_(n-1/2) + dt a_n, q_(n+1) = q_n + dt u_(n+1/2). So q, v and a
+    of one instant belong together: (q_(n+1) - q_(n-1)) / 2 dt = v_n + O(dt^2), and a trapezoid
+    integral of a reproduces v. (Plain symplectic Euler fed the dampers u_(n-1/2), half a step
+    behind the acceleration the sensors see.) Stability as symplectic Euler for the undamped part.
 
     V_arr, Vd_arr, s_arr: speed, acceleration and carbody-centre track position at each internal
-    step of the block (n_out * sub). At each output tick (before stepping) the truth is stored and
-    the anti-aliased sensor values sampled. Sensors: specific force of the mounting point along the
-    sensor's tilted axis, out = gain * n'.(a_rel + alpha x r + sf_ref) + bias + noise, then SOS filter."""
+    step of the block (n_out * sub). At each output tick (before stepping) the truth (q_n, v_n, a_n,
+    element d, v, f) is stored and the anti-aliased sensor values sampled. Sensors: specific force of
+    the mounting point along the sensor's tilted axis, out = gain * n'.(a_rel + alpha x r + sf_ref)
+    + bias + noise, then SOS filter."""
     nb = mass.shape[0]
     ndof = q.shape[0]
     ne = e_a.shape[0]
@@ -355,6 +365,8 @@ def run_block(
     nsec = sos.shape[0]
     F = np.zeros(ndof)
     qdd = np.zeros(ndof)
+    v = np.zeros(ndof)
+    half = 0.5 * dt
     sf_ref = np.zeros((nb, 5))
     e_tmp = np.zeros((ne, 3))
     w_tmp = np.zeros((nw, 4))
@@ -365,7 +377,9 @@ def run_block(
             V = V_arr[idx]
             Vd = Vd_arr[idx]
             save = save_truth and m == 0
-            forces(q, qd, t, V, Vd, s_arr[idx], inv_m, mass, inertia_z, bx0, bh, e_a, e_b, e_G, e_par,
+            for i in range(ndof):
+                v[i] = qd[i] + half * qdd_prev[i]
+            forces(q, v, t, V, Vd, s_arr[idx], inv_m, mass, inertia_z, bx0, bh, e_a, e_b, e_G, e_par,
                    w_body, w_motor, wr, w_pre, trk, sc, F, sf_ref, e_tmp, w_tmp, save)
             for i in range(ndof):
                 qdd[i] = F[i] * inv_m[i]
@@ -406,7 +420,7 @@ def run_block(
             if save:
                 for i in range(ndof):
                     out_q[k, i] = q[i]
-                    out_qd[k, i] = qd[i]
+                    out_qd[k, i] = v[i]
                     out_acc[k, i] = qdd[i]
                 for ib in range(nb):
                     # absolute (inertial) acceleration in the body's track-frame axes, gravity removed
@@ -420,10 +434,11 @@ def run_block(
                 for iw in range(nw):
                     for i in range(4):
                         out_w[k, iw, i] = w_tmp[iw, i]
-            # semi-implicit Euler
+            # velocity Verlet (leapfrog form): u_(n+1/2) = u_(n-1/2) + dt a_n, q_(n+1) = q_n + dt u_(n+1/2)
             for i in range(ndof):
                 qd[i] += dt * qdd[i]
                 q[i] += dt * qd[i]
+                qdd_prev[i] = qdd[i]
 
 
 # ------------------------------------------------------------------------------------------

@@ -94,7 +94,7 @@ def simulate(scn: Scenario, progress: bool = True, save_truth: bool = True, trut
     model = build_model(vehicle, scn, track)
     wr = scn.wheel_rail
     w_max = math.sqrt((wr.contact_stiffness_n_per_m + wr.track_stiffness_n_per_m) / wr.rail_mass_kg)
-    if w_max * dt > 1.0:  # semi-implicit Euler is stable below 2, accurate to a few % below 1
+    if w_max * dt > 1.0:  # leapfrog (velocity Verlet) is stable below 2, accurate to a few % below 1
         raise ValueError(f"step {dt * 1e3:.3f} ms too long for the rail mass on its contact (omega {w_max:.0f} rad/s): "
                          f"use substeps >= {math.ceil(w_max / scn.sample_rate_hz)}")
     q = static_equilibrium(model, float(V_int[0]) if n_int else 27.0)
@@ -106,6 +106,7 @@ def simulate(scn: Scenario, progress: bool = True, save_truth: bool = True, trut
     F, sf, _, _, _ = model.force(q, qd, 0.0, float(V_int[0]), float(Vd_int[0]), 0.0)
     x0 = channel_values(sens, q, F * model.inv_m, sf)
     zi = filter_initial_state(sens.sos, x0)
+    qdd_prev = F * model.inv_m  # a_(-1) for the integrator's velocity prediction (static: about 0)
     ne = model.e_a.shape[0]
     nw = model.w_body.shape[0]
     out_sens = np.zeros((n, nch))
@@ -133,7 +134,7 @@ def simulate(scn: Scenario, progress: bool = True, save_truth: bool = True, trut
         m = min(BLOCK_TICKS, n - k0)
         i0, i1 = k0 * sub, (k0 + m) * sub
         noise = rng.standard_normal((m * sub, nch)) * sens.noise_sigma
-        run_block(m, sub, dt, k0 / fs, V_int[i0:i1], Vd_int[i0:i1], s_int[i0:i1], q, qd, *model.args(),
+        run_block(m, sub, dt, k0 / fs, V_int[i0:i1], Vd_int[i0:i1], s_int[i0:i1], q, qd, qdd_prev, *model.args(),
                   sens.body, sens.r, sens.n, sens.pitch, sens.gain, sens.bias, sens.sos, zi, noise,
                   b_s, b_q, b_qd, b_acc, b_e, b_w, save_truth)
         out_sens[k0:k0 + m] = b_s[:m]
@@ -327,7 +328,7 @@ def truth_document(res: Result) -> dict:
         "samples": len(res.t),
         "truth_every_ticks": res.truth_every,
         "duration_s": len(res.t) / scn.sample_rate_hz,
-        "integration": {"method": "semi-implicit Euler", "dt_s": 1.0 / (scn.sample_rate_hz * scn.substeps),
+        "integration": {"method": "velocity Verlet (predicted damper velocity)", "dt_s": 1.0 / (scn.sample_rate_hz * scn.substeps),
                         "substeps": scn.substeps},
         "track": {"class": scn.track_class, "spectrum": "FRA (Hamid & Yang 1981)" if scn.track_class else "none",
                   "A_v_A_a_cm2_rad_per_m": FRA_CLASSES.get(scn.track_class),
