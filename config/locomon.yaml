@@ -154,6 +154,14 @@ can:
 reference:
   baseline_file: null                   # a JSON baseline written at commissioning, if any
 
+# The vehicle's commissioning record (locomon_edge/vehicle.py parse_commissioning): each
+# accelerometer's sensitivity from a tilt/flip test against gravity and the surveyed as-installed
+# sensor positions. Applied to the channels at load; the kinematics divides by the measured gains
+# and uses the surveyed points. The simulator writes the record its installation would give
+# (<out>/commissioning.yaml). null: nominal gains, design positions.
+commissioning:
+  file: null                            # relative to this file, e.g. commissioning/<vehicle id>.yaml
+
 # Fault detection and isolation (locomon_edge/diagnosis; README "Fault detection and isolation").
 # A band is a limit on r = estimate / reference (reference: the commissioning baseline where
 # recorded, else Table 1) of the value the named group reads: an axle or pair average reads the

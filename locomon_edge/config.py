@@ -15,7 +15,7 @@ from typing import Any
 
 from ._validate import Problems, Section
 from .errors import ConfigError
-from .vehicle import Vehicle, check_vehicle, parse_vehicle
+from .vehicle import Commissioning, Vehicle, apply_commissioning, check_vehicle, parse_commissioning, parse_vehicle
 from .daemon_settings import ShellSettings, parse_daemon_settings
 from .diagnosis.settings import DiagnosisSettings, parse_diagnosis
 from .modules import (EstimatorSettings, ModulesSettings, SignalChainSettings, parse_estimator, parse_modules,
@@ -53,6 +53,7 @@ class Config:
     signal_chain: SignalChainSettings = field(default_factory=SignalChainSettings)  # modules.py
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)  # modules.py
     modules: ModulesSettings | None = field(default=None, hash=False)  # modules.py
+    commissioning: Commissioning | None = field(default=None, hash=False)  # applied to vehicle.channels_all
 
 
 def _parse_can(sec: Section, base: Path) -> CanSettings:
@@ -81,6 +82,30 @@ def _parse_reference(sec: Section, base: Path) -> Reference:
     return Reference(path)
 
 
+def _parse_commissioning(sec: Section, base: Path, vehicle: Vehicle, problems: Problems):
+    """``commissioning: {file: PATH|null}``: the per-vehicle commissioning record (sensor gains from a
+    tilt/flip test, surveyed positions; vehicle.parse_commissioning). Returns (record, raw data)."""
+    raw = sec.raw("file", None)
+    sec.reject_unknown()
+    if raw is None:
+        return None, None
+    if not isinstance(raw, str):
+        sec.error("file", f"must be a path or null (got {raw!r})")
+        return None, None
+    path = base / raw
+    if not path.is_file():
+        sec.error("file", f"file not found: {path}")
+        return None, None
+    try:
+        data = load_yaml(path)
+    except ConfigError as e:
+        for p in e.problems:
+            sec.error("file", f"{path}: {p}")
+        return None, None
+    rec = parse_commissioning(Section(data, f"commissioning[{path.name}]", problems), vehicle, str(path))
+    return rec, data
+
+
 # Sections parsed elsewhere; they must at least be mappings. Their owners validate them.
 OTHER_SECTIONS = ("signal_chain", "estimator", "modules", "diagnosis", "daemon", "zenoh", "outbox")
 
@@ -95,6 +120,7 @@ def parse_config(data: Any, path: Path) -> Config:
     vehicle = parse_vehicle(top.section("vehicle"), top.section("sensors"))
     if not problems:
         check_vehicle(vehicle, problems)
+    vehicle_ok = not problems
     # Sections derived from the vehicle (modules, diagnosis) are checked once the vehicle is
     # valid: a broken vehicle would make every one of their entries fail too (a cascade that
     # hides the one real problem).
@@ -102,6 +128,12 @@ def parse_config(data: Any, path: Path) -> Config:
     base = path.parent
     can = _parse_can(top.section("can"), base)
     reference = _parse_reference(top.section("reference", {}), base)
+    commissioning, comm_data = (None, None)
+    if vehicle_ok:  # the record refers to the vehicle's channels
+        commissioning, comm_data = _parse_commissioning(top.section("commissioning", {}), base, vehicle, problems)
+        vehicle = apply_commissioning(vehicle, commissioning)
+    else:
+        top.raw("commissioning", None)
     sections = {}
     for name in OTHER_SECTIONS:
         sections[name] = top.raw(name, {})
@@ -115,9 +147,10 @@ def parse_config(data: Any, path: Path) -> Config:
     shell = parse_daemon_settings(sections["daemon"], sections["zenoh"], sections["outbox"], base, problems)
     top.reject_unknown()
     problems.raise_if_any()
-    digest = hashlib.sha256(repr(_canonical(data)).encode()).hexdigest()[:16]
+    canon = repr(_canonical(data)) + (repr(_canonical(comm_data)) if comm_data is not None else "")
+    digest = hashlib.sha256(canon.encode()).hexdigest()[:16]
     return Config(path, digest, vehicle, can, reference, sections, shell=shell, diagnosis=diagnosis,
-                  signal_chain=signal_chain, estimator=estimator, modules=modules)
+                  signal_chain=signal_chain, estimator=estimator, modules=modules, commissioning=commissioning)
 
 
 def _parse_modules_guarded(sec: Section, vehicle: Vehicle, problems: Problems) -> ModulesSettings | None:

@@ -206,14 +206,24 @@ class Kinematics:
         self.n_channels_all = len(chans)
         H = np.zeros((self.used.size, self.index.n))
         Gm = np.zeros_like(H)
+        Hd = np.zeros_like(H)
         for r, ci in enumerate(self.used):
             c = chans[ci]
             o = self.index.offset[c.body]
-            H[r, o : o + 6] = point_row(vehicle.bodies[c.body], c.point_m, c.direction)
-            Gm[r, o : o + 6] = gravity_row(c.direction)
+            # commissioning: the reading is gain * (1) at the surveyed point (Channel.installed_m), so
+            # the rows carry the measured gain and H^+ divides by it
+            H[r, o : o + 6] = c.gain * point_row(vehicle.bodies[c.body], c.installed_m, c.direction)
+            Gm[r, o : o + 6] = c.gain * gravity_row(c.direction)
+            Hd[r, o : o + 6] = point_row(vehicle.bodies[c.body], c.point_m, c.direction)
         self.H = H
-        self.Hp = np.linalg.pinv(H, rcond=rcond) if H.size else np.zeros((self.index.n, 0))
-        proj = self.Hp @ H  # projector on the row space (observed DOF space)
+        Hdp = np.linalg.pinv(Hd, rcond=rcond) if H.size else np.zeros((self.index.n, 0))
+        proj = Hdp @ Hd  # projector on the design row space (observed DOF space)
+        if np.array_equal(H, Hd):
+            self.Hp = Hdp
+        else:
+            # calibrated rows, solved within the design's observed DOF space: millimetre survey offsets
+            # must not make a DOF the layout cannot see "observed" through a tiny singular value
+            self.Hp = np.linalg.pinv(H @ proj, rcond=rcond)
         self.observed_dof = np.diag(proj) > 1.0 - 1e-6  # fully observed (not only in a combination)
         self.C = C
         self.M = _clean(C @ self.Hp)  # (n_q, n_used)

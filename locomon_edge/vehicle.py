@@ -77,6 +77,15 @@ class Channel:
     range_m_s2: float
     slot: int  # index of the channel in its bogie's sample frame
     fitted: bool  # present in the configured layout
+    # commissioning record (apply_commissioning): measured sensitivity, reading = gain * true, and the
+    # surveyed as-installed point (vehicle coordinates); point_m stays the design point
+    gain: float = 1.0
+    surveyed_m: Vec3 | None = None
+
+    @property
+    def installed_m(self) -> Vec3:
+        """Where the sensor is: the surveyed point if the commissioning record has one, else the design point."""
+        return self.surveyed_m if self.surveyed_m is not None else self.point_m
 
 
 @dataclass(frozen=True)
@@ -471,3 +480,99 @@ def check_vehicle(v: Vehicle, problems: Problems) -> None:
         n = len(v.frame_channels(bg.name))
         if n > 29:  # 64-byte frame: 2 counter + 1 status + 2n + 2 CRC (+1 spare)
             problems.add("sensors.definitions", f"bogie {bg.name} has {n} channels; a 64-byte frame holds at most 29")
+
+
+# ----------------------------------------------------------------------------------------
+# commissioning record: each accelerometer's sensitivity (tilt/flip test) and surveyed position
+
+# A tilt/flip test reading this far from the nominal sensitivity is a wrong or failed sensor (or a
+# wrong range setting), not a calibration; a survey this far from the design point is a wrong record.
+GAIN_LIMITS = (0.8, 1.25)
+SURVEY_TOLERANCE_M = 0.05
+
+
+@dataclass(frozen=True)
+class ChannelCalibration:
+    gain: float  # measured sensitivity relative to nominal: reading = gain * specific force (+ bias)
+    at_m: Vec3 | None  # surveyed as-installed point, vehicle coordinates; None = design point
+
+
+@dataclass(frozen=True)
+class Commissioning:
+    """A per-vehicle commissioning record (``commissioning.file``), see :func:`parse_commissioning`."""
+
+    path: str
+    vehicle_id: str
+    date: str
+    method: str
+    gain_uncertainty: float  # 1-sigma, relative, of each measured gain
+    position_uncertainty_m: float  # 1-sigma per coordinate of each surveyed point
+    channels: dict[str, ChannelCalibration] = field(hash=False)
+
+
+def parse_commissioning(sec: Section, vehicle: Vehicle, path: str) -> Commissioning:
+    """Validate a commissioning record (YAML mapping)::
+
+        schema_version: 1
+        vehicle_id: <vehicle.id>          # must match the config's vehicle
+        date: "2026-12-13"                # optional, free text
+        method: "..."                     # optional, free text
+        uncertainty: {gain: 0.001, position_m: 0.001}   # 1-sigma of the measurements (optional)
+        channels:                         # any subset of the vehicle's channels, by channel name
+          A.axlebox_1L.z: {gain: 1.0043, at_m: [6.203, 1.001, 0.552]}   # at_m optional
+
+    gain in GAIN_LIMITS; at_m within SURVEY_TOLERANCE_M of the channel's design point. Problems are
+    recorded on ``sec`` (key path and bad value), never raised here."""
+    version = sec.int("schema_version")
+    if version and version != 1:
+        sec.error("schema_version", f"must be 1 (got {version!r})")
+    vid = sec.str("vehicle_id")
+    if vid and vid != vehicle.id:
+        sec.error("vehicle_id", f"record is for another vehicle: config vehicle.id is {vehicle.id!r} (got {vid!r})")
+    date = str(sec.raw("date", ""))
+    method = sec.str("method", "")
+    usec = sec.section("uncertainty", {})
+    ug = usec.float("gain", 0.0, min=0.0, max=0.05)
+    up = usec.float("position_m", 0.0, min=0.0, max=SURVEY_TOLERANCE_M)
+    usec.reject_unknown()
+    csec = sec.section("channels")
+    names = {c.name: c for c in vehicle.channels_all}
+    out: dict[str, ChannelCalibration] = {}
+    for name, _ in csec.items():
+        if name not in names:
+            csec.error(str(name), f"unknown channel (got {name!r}); channels are <bogie>.<sensor>.<axis>, e.g. "
+                                  f"{vehicle.channels_all[0].name if vehicle.channels_all else 'A.axlebox_1L.z'}")
+            continue
+        ch = names[name]
+        c = csec.section(name)
+        gain = c.float("gain", positive=True)
+        if gain == gain and gain > 0 and not (GAIN_LIMITS[0] <= gain <= GAIN_LIMITS[1]):
+            c.error("gain", f"must be within {GAIN_LIMITS[0]}..{GAIN_LIMITS[1]} of nominal: a sensitivity this far off is a "
+                            f"wrong or failed sensor, not a calibration (got {gain!r})")
+        at = None
+        if c.has("at_m"):
+            xyz = c.floats("at_m", length=3)
+            if len(xyz) == 3 and all(v == v for v in xyz):
+                d = _dist(tuple(xyz), ch.point_m)
+                if d > SURVEY_TOLERANCE_M:
+                    c.error("at_m", f"surveyed point is {d:.3f} m from the design point {_fmt(ch.point_m)} "
+                                    f"(more than {SURVEY_TOLERANCE_M} m: wrong sensor or wrong record) (got {list(xyz)})")
+                else:
+                    at = tuple(xyz)
+        c.reject_unknown()
+        out[name] = ChannelCalibration(gain if gain == gain and gain > 0 else 1.0, at)
+    sec.reject_unknown()
+    return Commissioning(path, vid, date, method, ug, up, out)
+
+
+def apply_commissioning(vehicle: Vehicle, rec: Commissioning | None) -> Vehicle:
+    """The vehicle with each recorded channel's measured gain and surveyed point (others unchanged)."""
+    import dataclasses
+
+    if rec is None or not rec.channels:
+        return vehicle
+    chans = []
+    for c in vehicle.channels_all:
+        cal = rec.channels.get(c.name)
+        chans.append(c if cal is None else dataclasses.replace(c, gain=cal.gain, surveyed_m=cal.at_m))
+    return dataclasses.replace(vehicle, channels_all=tuple(chans))
