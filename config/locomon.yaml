@@ -172,6 +172,8 @@ diagnosis:
   verdict:
     max_relative_std: 0.10              # no verdict while std / reference is above this
     min_settled_s: 5.0                  # ... or until the core has called it settled this long
+    max_drift_relative: 0.02            # ... and it moved less than this x reference over those last min_settled_s
+                                        #     (unless confidently in the same fault band at both ends)
     confidence_sigma: 2.0
     hysteresis: 0.05                    # leave a band only when r is this far back inside
     raise_evaluations: 3                # debounce: consecutive evaluations ...
@@ -280,11 +282,16 @@ diagnosis:
            advice: "Primary spring stiffened (aged rubber): replace at the next depot visit."}
         - {name: off_nominal, level: watch, below: 0.80, severity: advisory, advice: ""}
         - {name: stiff, level: watch, above: 1.30, severity: advisory, advice: ""}
-    # Motor-link damping read 0.0-0.7 with 2-9 % std on fault-free training runs at 110 km/h (seeds 4, 6):
-    # with this estimator it cannot carry an alarm; shown in health only.
+    # Motor-link damping: only a failed damper raises an alarm. Around 110 km/h the 16.9 Hz frame-bounce /
+    # motor-nose mode reaches the three axles with a phase step of 2 pi + pi/3 (2.1 m axle pitch), where the
+    # three link velocities are nearly dependent (V1 - V2 + V3 ~ 0; the Cmz estimates correlate -0.85/+0.75):
+    # the 1 % accelerometer scale factors then bias single Cmz by up to -0.6 (training seeds 1-19 at 80-120 km/h:
+    # healthy 0.39-1.51, failed -0.21..0.28). README "Weak estimates".
     motor_link_vertical_damping:
       damping:
-        - {name: low, level: watch, below: 0.50, severity: advisory, advice: ""}
+        - {name: failed, below: 0.40, severity: maintenance,
+           advice: "Traction motor nose link damping failed: inspect the nose link at the next depot visit."}
+        - {name: low, level: watch, below: 0.70, severity: advisory, advice: ""}
         - {name: high, level: watch, above: 1.60, severity: advisory, advice: ""}
 
 # --- Estimation (issue 3): signal chain, estimator and the paper's three modules as data ---------

@@ -10,10 +10,10 @@ For each layout it runs, with the simulator's default sensor errors:
   (goal <= 0.5), and the false-alarm rate per 10,000 km; a training run (seed 1, the paper's
   track) is reported apart;
 * the paper fault case: each injected fault's group named, and nothing else;
-* a sweep of single faults on bogie A: each damper kind failed (one yaw damper, the yaw pair,
-  one lateral damper, one primary vertical damper, one motor-link damping) and each spring or
-  bushing kind x2 and x0.5 (primary spring 1L all directions, secondary spring FR all directions,
-  motor link 1 stiffness); a miss is listed as undetectable only when the final std of its group
+* a sweep of single faults on each bogie (``sweep_cases``): each damper kind failed (one yaw
+  damper, the yaw pair, one lateral damper, one primary vertical damper, one motor-link damping)
+  and each spring or bushing kind x2 and x0.5 (a primary spring in all directions, a secondary
+  spring in all directions, a motor link's stiffness; bogie B at other positions); a miss is listed as undetectable only when the final std of its group
   is at least a third of the fault's size on that group;
 * time to alarm at 100 km/h for the yaw pair and one yaw damper failed from the start, and for one
   yaw damper failing in service ``--onset-s`` into a run after the core and diagnoser state were
@@ -42,18 +42,39 @@ import numpy as np  # noqa: E402
 BEGIN = "<!-- detection-matrix:begin -->"
 END = "<!-- detection-matrix:end -->"
 
-DAMPER_FAULTS = [
-    ("one yaw damper failed", [("A.yaw_damper.L", {"c": 0.0})]),
-    ("yaw damper pair failed", [("A.yaw_damper.L", {"c": 0.0}), ("A.yaw_damper.R", {"c": 0.0})]),
-    ("one lateral damper failed", [("A.secondary_lateral_damper.F", {"c": 0.0})]),
-    ("primary vertical damper failed", [("A.primary_vertical_damper.1L", {"c": 0.0})]),
-    ("motor link damping failed", [("A.motor_link.1", {"c": 0.0})]),
-]
-STIFF_FAULTS = [
-    ("primary spring 1L", "A.primary_spring.1L", None),
-    ("secondary spring FR", "A.secondary_spring.FR", None),
-    ("motor link 1 stiffness", "A.motor_link.1", "k"),
-]
+# The sweep's single faults, per bogie: each damper kind failed, each spring or bushing kind x2 and
+# x0.5 (one element at a time). Bogie B uses other positions (a middle axle, the other side, the
+# rear) so that the sweep covers more than one column of each module.
+SWEEP_ELEMENTS = {
+    "A": {"yaw": ("L", "R"), "lateral_damper": "F", "primary_damper": "1L", "motor_damping": "1",
+          "primary_spring": "1L", "secondary_spring": "FR", "motor_stiffness": "1"},
+    "B": {"yaw": ("L", "R"), "lateral_damper": "R", "primary_damper": "5R", "motor_damping": "5",
+          "primary_spring": "6R", "secondary_spring": "RL", "motor_stiffness": "6"},
+}
+
+
+def sweep_cases(bogie: str) -> list[tuple[str, list]]:
+    """(case name, [(element, scale)]) of the single-fault sweep on one bogie."""
+    e = SWEEP_ELEMENTS[bogie]
+    b = bogie
+    cases = [
+        (f"{b}: one yaw damper failed", [(f"{b}.yaw_damper.{e['yaw'][0]}", {"c": 0.0})]),
+        (f"{b}: yaw damper pair failed", [(f"{b}.yaw_damper.{e['yaw'][0]}", {"c": 0.0}),
+                                          (f"{b}.yaw_damper.{e['yaw'][1]}", {"c": 0.0})]),
+        (f"{b}: one lateral damper failed ({e['lateral_damper']})",
+         [(f"{b}.secondary_lateral_damper.{e['lateral_damper']}", {"c": 0.0})]),
+        (f"{b}: primary vertical damper {e['primary_damper']} failed",
+         [(f"{b}.primary_vertical_damper.{e['primary_damper']}", {"c": 0.0})]),
+        (f"{b}: motor link {e['motor_damping']} damping failed", [(f"{b}.motor_link.{e['motor_damping']}", {"c": 0.0})]),
+    ]
+    for name, el, key in ((f"primary spring {e['primary_spring']}", f"{b}.primary_spring.{e['primary_spring']}", None),
+                          (f"secondary spring {e['secondary_spring']}", f"{b}.secondary_spring.{e['secondary_spring']}", None),
+                          (f"motor link {e['motor_stiffness']} stiffness", f"{b}.motor_link.{e['motor_stiffness']}", "k")):
+        for fac in (2.0, 0.5):
+            cases.append((f"{b}: {name} x{fac:g}", [(el, {key: fac} if key else fac)]))
+    return cases
+
+
 PAPER_FAULTS = [
     ("A.yaw_damper.L", {"c": 0.0}), ("A.yaw_damper.R", {"c": 0.0}),
     ("A.secondary_lateral_damper.F", {"c": 0.0}), ("A.secondary_lateral_damper.R", {"c": 0.0}),
@@ -323,10 +344,7 @@ def run_layout(layout, full, onset_s, log):
     log(f"  {layout} paper case: named {[x['group_named'] for x in rows]}, unexpected {len(others)}")
     # --- sweep
     sweep = []
-    cases = [(n, f) for n, f in DAMPER_FAULTS]
-    for n, el, key in STIFF_FAULTS:
-        for fac in (2.0, 0.5):
-            cases.append((f"{n} x{fac:g}", [(el, {key: fac} if key else fac)]))
+    cases = sweep_cases("A") + sweep_cases("B")
     for n, faults in cases:
         r = run_case(cfg, scenario(f"sweep {n}", 7, layout, dur, faults=faults))
         rows, others = judge_fault_run(r, faults, cfg)
@@ -336,7 +354,7 @@ def run_layout(layout, full, onset_s, log):
     out["sweep"] = sweep
     tta = {}
     for n in ("one yaw damper failed", "yaw damper pair failed"):
-        case = next(s for s in sweep if s["case"] == n)
+        case = next(s for s in sweep if s["case"] == f"A: {n}")
         tta[n] = min((x["first_alarm_s"] for x in case["rows"] if x["first_alarm_s"] is not None), default=None)
     # --- in service: healthy run, checkpoint, new run with onset
     first = run_case(cfg, scenario("in-service part 1 (healthy)", 31, layout, dur))
@@ -433,8 +451,8 @@ def main(layouts=("recommended", "paper"), full=False, json_path=None, readme=No
     result = {
         "full": full,
         "reduced": None if full else (
-            "3 unseen fault-free runs of 60 s (full: 20 of 150 s), one training run, sweep on bogie A only "
-            f"with one element per kind, runs of 60 s, in-service onset at {onset:g} s after a 60 s healthy "
+            "3 unseen fault-free runs of 60 s (full: 20 of 150 s), one training run, the sweep on both bogies "
+            f"with runs of 60 s, in-service onset at {onset:g} s after a 60 s healthy "
             "run (full: 600 s)"),
         "config_hash": load_config(CONFIG).config_hash,
         "generated_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),

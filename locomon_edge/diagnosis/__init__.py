@@ -24,6 +24,7 @@ settled (see :func:`select_tracking`).
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 from typing import Any
@@ -43,7 +44,7 @@ from .alarms import (
     Seen,
 )
 from .health import FAULT, SETTLING, HealthTracker, Judgement
-from .isolation import Family, estimate_key, families, isolate
+from .isolation import Family, element_kind, estimate_key, estimate_property, families, isolate
 from .sensors import SensorMonitor, SensorReport, default_channel_modules, self_test
 from .settings import DiagnosisSettings, parse_diagnosis
 from .tracking import WindowTracker
@@ -138,6 +139,7 @@ class Diagnoser:
         self._health: dict[str, dict] = {}
         self._onset: dict[str, Seen] = {}  # family key -> first evaluation of its pending band
         self._settled_since: dict[str, int] = {}  # estimate key -> sample it became settled
+        self._drift_hist: dict[str, deque] = {}  # estimate key -> (sample, estimate) over min_settled_s
         self._family_nominals: dict[str, dict[str, float]] = {}
         self.baselines: dict[str, float] = {}  # estimate key -> re-baselined reference
         self._rebaseline: dict[str, dict] = {}  # family key -> {"since": sample, "reset_seen": bool}
@@ -168,9 +170,15 @@ class Diagnoser:
         ``gating.hold_after_s`` after they end."""
         seen = Seen(int(sample_index), utc, position)
         events: list[AlarmEvent] = []
-        estimates = self._settle_time(select_tracking(list(estimates)), int(sample_index))
+        estimates = select_tracking(list(estimates))
+        moving = self._drifting(estimates, int(sample_index))
+        estimates = self._settle_time(estimates, int(sample_index))
         if self.window is not None:
             estimates = self.window.process(estimates)
+        if moving:  # still moving: no verdict on it (a window estimate after a change is judged on its own)
+            changed = self.window.changed if self.window is not None else ()
+            estimates = [replace(e, settled=False) if estimate_key(e) in moving and estimate_key(e) not in changed
+                         else e for e in estimates]
         frozen_modules = self._sensor_alarms(estimates, sensor_report, seen, events)
         held = self._gate(int(sample_index), speed_mps, conditions)
         for fam in families(estimates):
@@ -225,6 +233,7 @@ class Diagnoser:
             "last_speed": list(self._last_speed) if self._last_speed else None,
             "hold_until": self._hold_until,
             "settled_since": dict(self._settled_since),
+            "drift_history": {k: [list(x) for x in v] for k, v in self._drift_hist.items()},
             "window": self.window.state_dict() if self.window is not None else None,
         }
 
@@ -245,6 +254,7 @@ class Diagnoser:
         self._last_speed = (int(ls[0]), float(ls[1])) if ls else None
         self._hold_until = int(d.get("hold_until", -1))
         self._settled_since = {k: int(v) for k, v in d.get("settled_since", {}).items()}
+        self._drift_hist = {k: deque((int(a), float(b), float(c)) for a, b, c in v) for k, v in d.get("drift_history", {}).items()}
         if self.window is not None and d.get("window"):
             self.window.load_state_dict(d["window"])
 
@@ -273,6 +283,53 @@ class Diagnoser:
                     e = replace(e, settled=False)
             out.append(e)
         return out
+
+    def _drifting(self, estimates: list[ParameterEstimate], sample_index: int) -> set[str]:
+        """Keys of core-settled records still moving: the estimate changed by more than
+        ``verdict.max_drift_relative`` of its reference over the last ``verdict.min_settled_s``
+        (a growing-memory estimate converging from one side has a small std long before it stops
+        moving). They get no verdict (held if they had one), except a record confidently inside
+        the same fault band at both ends of that window (its movement cannot change the verdict;
+        a failed damper converging towards 0 is not delayed). A combination whose reference is 0
+        (``*_front_minus_rear``) is measured against the largest reference of its bogie and
+        quantity. Off when ``min_settled_s`` is 0."""
+        v = self.settings.verdict
+        need = int(round(v.min_settled_s * self.sample_rate_hz))
+        if need <= 0:
+            self._drift_hist.clear()
+            return set()
+        scale: dict[tuple[str, str], float] = {}
+        for e in estimates:
+            k = (e.bogie, e.quantity)
+            scale[k] = max(scale.get(k, 0.0), abs(e.reference))
+        moving = set()
+        for e in estimates:
+            key = estimate_key(e)
+            if not e.settled or not math.isfinite(e.estimate):
+                self._drift_hist.pop(key, None)  # unsettled at the core: start again
+                continue
+            h = self._drift_hist.get(key)
+            if h is None or (h and sample_index < h[-1][0]):
+                h = self._drift_hist[key] = deque()
+            if not h or sample_index > h[-1][0]:
+                h.append((sample_index, float(e.estimate), float(e.std)))
+            while len(h) >= 2 and h[1][0] <= sample_index - need:
+                h.popleft()
+            ref = abs(e.reference) or scale.get((e.bogie, e.quantity), 0.0)
+            if sample_index - h[0][0] < need:
+                moving.add(key)  # not yet a full window of history (e.g. just restored)
+            elif ref > 0 and abs(e.estimate - h[0][1]) > v.max_drift_relative * ref:
+                if not (e.reference and self._same_fault_band(e, h[0][1], h[0][2])):
+                    moving.add(key)
+        return moving
+
+    def _same_fault_band(self, e: ParameterEstimate, old_estimate: float, old_std: float) -> bool:
+        """Is record e confidently inside one fault band now and with (old_estimate, old_std)?"""
+        kind = "+".join(sorted({element_kind(x) for x in e.elements}))
+        bands = self.settings.bands_for(kind, estimate_property(e), e.quantity)
+        ref, k = abs(e.reference), self.settings.verdict.confidence_sigma
+        return any(b.level == FAULT and b.entered(e.estimate / ref, e.std / ref, k)
+                   and b.entered(old_estimate / ref, old_std / ref, k) for b in bands)
 
     def _gate(self, sample_index: int, speed: float | None, conditions: Iterable[str] | None) -> bool:
         g = self.settings.gating

@@ -50,6 +50,7 @@ class Band:
 class Verdict:
     max_relative_std: float = 0.10
     min_settled_s: float = 5.0  # an estimate counts as settled only after being so this long
+    max_drift_relative: float = 0.02  # ... and once it moved less than this x reference over the last min_settled_s
     confidence_sigma: float = 2.0
     hysteresis: float = 0.05
     raise_evaluations: int = 3

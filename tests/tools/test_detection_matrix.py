@@ -93,3 +93,21 @@ def test_commissioning_self_test_on_a_simulated_run(cfg):
     pairs = {tuple(f["channels"]): f["result"] for f in self_test(sw, cfg.vehicle, lim, standstill=False)}
     assert pairs[("A.axlebox_3L.z", "A.axlebox_3R.z")] == "swapped"
     assert [k for k, r in pairs.items() if r == "swapped"] == [("A.axlebox_3L.z", "A.axlebox_3R.z")]
+
+
+def test_the_sweep_covers_each_bogie_each_damper_failed_and_each_spring_kind_doubled_and_halved(cfg):
+    ids = {e.id for e in cfg.vehicle.elements}
+    for bogie in ("A", "B"):
+        cases = dm.sweep_cases(bogie)
+        faults = [f for _, fs in cases for f in fs]
+        assert all(el in ids and el.startswith(f"{bogie}.") for el, _ in faults)
+        failed = {el.split(".")[1] for el, s in faults if s == {"c": 0.0}}
+        assert failed == {"yaw_damper", "secondary_lateral_damper", "primary_vertical_damper", "motor_link"}
+        assert any(len(fs) == 2 and all(el.split(".")[1] == "yaw_damper" for el, _ in fs) for _, fs in cases)
+        scaled = {}
+        for el, s in faults:
+            if s != {"c": 0.0}:
+                factor = s if isinstance(s, float) else s["k"]
+                scaled.setdefault(el.split(".")[1], set()).add(factor)
+        assert scaled == {k: {2.0, 0.5} for k in ("primary_spring", "secondary_spring", "motor_link")}
+    assert {c for c, _ in dm.sweep_cases("A")}.isdisjoint({c for c, _ in dm.sweep_cases("B")})

@@ -1,3 +1,5 @@
+import json
+
 import pytest
 
 from locomon_edge.diagnosis.health import FAULT, NOT_IDENTIFIABLE, OK, SENSOR_FAULT, SETTLING, WATCH, HealthTracker, Judgement
@@ -119,3 +121,61 @@ def test_verdict_waits_min_settled_s_after_the_core_settles(production_config):
     v = production_config.diagnosis.verdict
     assert first_fault == 2 + int(need) + max(v.raise_evaluations - 1, int(v.raise_s))
     assert set(states[: 2 + int(need)]) == {"settling"}
+
+
+def _states(d, ratios, t0=0):
+    from ._streams import csx
+
+    out = []
+    for i, r in enumerate(ratios):
+        s = (t0 + i) * 1000
+        d.update([csx(r, rel_std=0.01, sample_index=s)], s, speed_mps=27.0)
+        out.append(d.health()[0]["state"])
+    return out
+
+
+def test_a_settled_estimate_still_moving_gets_no_verdict(production_config):
+    from locomon_edge.diagnosis import Diagnoser
+
+    v = production_config.diagnosis.verdict
+    assert v.max_drift_relative > 0
+    step = 2.0 * v.max_drift_relative / v.min_settled_s  # per second: twice the allowed drift
+    # converging from below towards nominal (as Kpx/Kpy do): small std, but moving
+    moving = [min(1.0, 0.85 + step * i) for i in range(40)]
+    states = _states(Diagnoser(production_config), moving)
+    first = states.index("ok")
+    stop = next(i for i, r in enumerate(moving) if r >= 1.0)  # stops moving here
+    # no verdict while it moves by more than the limit over the window
+    assert set(states[:first]) == {"settling"}
+    assert first > stop and moving[first] == 1.0
+    # the same record holding still gets its verdict after min_settled_s
+    still = _states(Diagnoser(production_config), [0.95] * 20)
+    assert still.index("ok") == int(v.min_settled_s)
+
+
+def test_a_failing_estimate_moving_deeper_into_its_fault_band_is_not_delayed(production_config):
+    from locomon_edge.diagnosis import Diagnoser
+
+    v = production_config.diagnosis.verdict
+    # a yaw damper pair estimate converging 0.55 -> 0.45: moving, but confidently "failed" throughout
+    falling = [max(0.45, 0.55 - 0.01 * i) for i in range(30)]
+    still = [0.45] * 30
+    assert _states(Diagnoser(production_config), falling).index("fault") == \
+        _states(Diagnoser(production_config), still).index("fault")
+    # while moving out of every band (0.45 -> 0.95 in 5 s) it is not judged: the verdict is held
+    d = Diagnoser(production_config)
+    _states(d, still)
+    rising = [0.45 + 0.1 * i for i in range(1, 6)]
+    _states(d, rising, t0=30)
+    assert d.health()[0]["held"] and d.health()[0]["state"] == "fault"
+
+
+def test_drift_history_survives_a_checkpoint(production_config):
+    from locomon_edge.diagnosis import Diagnoser
+
+    a = Diagnoser(production_config)
+    _states(a, [0.95] * 10)
+    b = Diagnoser(production_config)
+    b.load_state_dict(json.loads(json.dumps(a.state_dict())))
+    # restored: judged at once, as the original would be
+    assert _states(b, [0.95], t0=10) == _states(a, [0.95], t0=10) == ["ok"]
