@@ -509,3 +509,42 @@ def test_sensor_faults_change_only_their_channels_from_the_onset():
     with pytest.raises(ConfigError, match="A.carbody_L.z"):
         simulate(scenario(duration_s=0.01, sensor_faults=[{"channel": "A.carbody_L.z", "kind": "stuck"}]),
                  progress=False)
+
+
+def test_velocity_belongs_to_the_instant_of_position_and_acceleration():
+    """Velocity Verlet: the stored v_n equals the central difference of q to O(dt^2); the semi-implicit
+    Euler it replaced stored the half-step velocity, dt/2 a_n behind (the skew biased Cmz)."""
+    res = simulate(scenario(duration_s=0.3, sample_rate_hz=5000, substeps=1, layout="recommended"), progress=False)
+    dt = 1.0 / 5000
+    q, v, a = (np.asarray(x, float) for x in (res.q, res.qd, res.acc))
+    j = 6 * res.model.body_index("A.bogie_frame") + 2  # frame bounce (acc has no gravity/frame terms in z)
+    central = (q[2:, j] - q[:-2, j]) / (2 * dt)
+    skew = np.abs(0.5 * dt * a[1:-1, j]).max()
+    err = np.abs(central - v[1:-1, j]).max()
+    assert skew > 0
+    assert err < 0.1 * skew, (err, skew)
+
+
+def test_commissioning_record_measures_the_installation_within_its_uncertainty(short_run, tmp_path):
+    from simulator.run import commissioning_record, write_commissioning
+
+    rec = commissioning_record(short_run)
+    path = tmp_path / "commissioning.yaml"
+    write_commissioning(path, rec)
+    cfg = load_config(overrides={"sensors.layout": "paper", "commissioning.file": str(path)})
+    errs = short_run.sensor_errors
+    assert set(cfg.commissioning.channels) == set(short_run.sensor_names)
+    assert cfg.commissioning.gain_uncertainty == pytest.approx(1e-3)
+    g_meas = np.array([cfg.vehicle.channel(n).gain for n in short_run.sensor_names])
+    g_true = np.array([(1 + errs[n]["scale_factor"]) * np.cos(errs[n]["misalignment_rad"]) for n in short_run.sensor_names])
+    rel = g_meas / g_true - 1
+    assert np.abs(g_true - 1).max() > 0.005  # the 1 % scale factors are on in the recording ...
+    assert 0.5e-3 < rel.std() < 2e-3 and np.abs(rel).max() < 5e-3  # ... and measured to 0.1 %
+    p_err = []
+    for n in short_run.sensor_names:
+        ch = cfg.vehicle.channel(n)
+        p_err.append(np.array(ch.installed_m) - np.array(ch.point_m) - np.array(errs[n]["position_error_m"]))
+    p_err = np.array(p_err)
+    assert 0.5e-3 < p_err.std() < 2e-3 and np.abs(p_err).max() < 5e-3
+    # one survey per sensor package: its axes share the surveyed point
+    assert cfg.vehicle.channel("A.axlebox_1L.z").installed_m == cfg.vehicle.channel("A.axlebox_1L.x").installed_m

@@ -356,6 +356,51 @@ def truth_document(res: Result) -> dict:
     }
 
 
+def commissioning_record(res: Result) -> dict:
+    """The commissioning record this installation would give (schema: vehicle.parse_commissioning).
+
+    Per fitted channel, the sensitivity a tilt/flip test against +-1 g measures, (1 + scale factor)
+    cos(misalignment) (1 + e_g), and per sensor package the surveyed point, design + mounting error
+    + e_p per coordinate; e_g, e_p normal with the scenario's ``commissioning`` 1-sigma, drawn from
+    the seed (their own stream: the recording does not change)."""
+    scn = res.scenario
+    cs = scn.commissioning
+    rng = np.random.default_rng([scn.seed, 7373])
+    sg = cs.gain_uncertainty_pct * 1e-2
+    sp = cs.position_uncertainty_mm * 1e-3
+    survey: dict[str, np.ndarray] = {}
+    chans = {}
+    for ch in res.cfg.vehicle.channels:
+        err = res.sensor_errors[ch.name]
+        gain = (1.0 + err["scale_factor"]) * math.cos(err["misalignment_rad"]) * (1.0 + sg * rng.standard_normal())
+        key = f"{ch.bogie}.{ch.sensor}"
+        if key not in survey:
+            survey[key] = np.array(ch.point_m) + np.array(err["position_error_m"]) + sp * rng.standard_normal(3)
+        chans[ch.name] = {"gain": float(gain), "at_m": [float(x) for x in survey[key]]}
+    return {
+        "schema_version": 1,
+        "vehicle_id": res.cfg.vehicle.id,
+        "date": "simulated",
+        "method": (f"simulated installation (scenario {scn.name}, seed {scn.seed}): tilt/flip test against +-1 g, "
+                   f"survey of the mounting points"),
+        "uncertainty": {"gain": sg, "position_m": sp},
+        "channels": chans,
+    }
+
+
+def write_commissioning(path: Path, rec: dict) -> None:
+    """The record as YAML, one flow mapping per channel."""
+    lines = ["# Commissioning record (simulated installation; schema: locomon_edge/vehicle.py parse_commissioning)",
+             f"schema_version: {rec['schema_version']}", f"vehicle_id: {rec['vehicle_id']}", f"date: {rec['date']}",
+             f"method: \"{rec['method']}\"",
+             f"uncertainty: {{gain: {rec['uncertainty']['gain']:.6g}, position_m: {rec['uncertainty']['position_m']:.6g}}}",
+             "channels:"]
+    for name, c in rec["channels"].items():
+        at = ", ".join(f"{x:.5f}" for x in c["at_m"])
+        lines.append(f"  {name}: {{gain: {c['gain']:.6f}, at_m: [{at}]}}")
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
 def write_outputs(res: Result, out_dir: Path, candump: bool = False, progress: bool = True) -> dict[str, float]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -378,4 +423,5 @@ def write_outputs(res: Result, out_dir: Path, candump: bool = False, progress: b
         np.savez(out_dir / "truth.npz", **truth_arrays(res))
     times["npz_s"] = time.perf_counter() - t0
     output.write_json(out_dir / "truth.json", truth_document(res))
+    write_commissioning(out_dir / "commissioning.yaml", commissioning_record(res))
     return times

@@ -15,6 +15,9 @@ Keys (defaults in brackets; every value the paper does not give is listed in REA
     layout: paper | recommended                                   [config's sensors.layout]
     sensor_errors: {enabled [true], noise_ug_per_rthz [100], bias_mg_rms [2], scale_factor_pct [1],
                     misalignment_deg [0.5], position_error_mm [5], anti_alias_hz [250], anti_alias_order [4]}
+    commissioning: {gain_uncertainty_pct [0.1], position_uncertainty_mm [1.0]}  (1-sigma of the
+                    installation's tilt/flip test and survey: the simulator writes commissioning.yaml,
+                    the record that installation would give, true errors measured with these errors)
     wheel_rail: {conicity [0.15], friction [0.3], kalker_factor [1.0], flange_clearance_mm [8],
                  flange_stiffness_n_per_m [30e6], contact_stiffness_n_per_m [1.5e9] (per wheel),
                  contact_damping_n_s_per_m [0] (per wheel), rail_crown_radius_m [0.3], min_creep_speed_m_s [5],
@@ -92,6 +95,14 @@ class SensorErrors:
 
 
 @dataclass(frozen=True)
+class CommissioningSurvey:
+    """Measurement uncertainty (1-sigma) of the simulated installation's commissioning record."""
+
+    gain_uncertainty_pct: float = 0.1  # tilt/flip test against +-1 g
+    position_uncertainty_mm: float = 1.0  # per coordinate, survey of the mounting point
+
+
+@dataclass(frozen=True)
 class WheelRail:
     conicity: float = 0.15
     friction: float = 0.3
@@ -133,6 +144,7 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
     raw: dict = field(default_factory=dict, hash=False)
     sensor_faults: tuple[SensorFault, ...] = ()
+    commissioning: CommissioningSurvey = field(default_factory=CommissioningSurvey)
 
     @property
     def travel_sign(self) -> float:
@@ -283,6 +295,14 @@ def parse_scenario(data: Any, path: Path | None = None, overrides: dict[str, Any
     if sensor_errors.anti_alias_hz >= 0.5 * rate * substeps:
         es.error("anti_alias_hz", f"must be below half the internal rate {0.5 * rate * substeps} Hz")
 
+    cs = top.section("commissioning", {})
+    dc = CommissioningSurvey()
+    commissioning = CommissioningSurvey(
+        gain_uncertainty_pct=cs.float("gain_uncertainty_pct", dc.gain_uncertainty_pct, min=0.0, max=5.0),
+        position_uncertainty_mm=cs.float("position_uncertainty_mm", dc.position_uncertainty_mm, min=0.0, max=50.0),
+    )
+    cs.reject_unknown()
+
     ws = top.section("wheel_rail", {})
     w = WheelRail()
     wheel_rail = WheelRail(
@@ -353,6 +373,7 @@ def parse_scenario(data: Any, path: Path | None = None, overrides: dict[str, Any
         faults=tuple(faults),
         raw=data,
         sensor_faults=tuple(sensor_faults),
+        commissioning=commissioning,
     )
 
 
