@@ -306,6 +306,7 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01) -> dict:
             if sensors is not None:
                 proc.report = sensors.process(blk)
             proc.sample_index = int(blk.sample_index[-1])
+            proc.invalidate()
             t2 = clock()
             t["core"] += t1 - t0
             t["sensor_monitor"] += t2 - t1

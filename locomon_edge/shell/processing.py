@@ -2,10 +2,16 @@
 
     proc = Processing(config)
     proc.step(block)                          # MonitoringCore.step + SensorMonitor.process
-    events = proc.diagnose(sample_index, utc) # Diagnoser.update on the latest estimates
+    events = proc.diagnose(utc)               # Diagnoser.update on the latest estimates
 
-Diagnosis runs on sample time (every ``diagnosis_interval_ticks``, decided by the caller with
-:meth:`due`), never on wall time, so a replay at any speed gives the same alarms. Any object with
+Diagnosis runs on sample time (every ``diagnosis_interval_ticks``, default one second of samples,
+decided by the caller with :meth:`due`), never on wall time, so a replay at any speed gives the
+same alarms. Once a second is what a depot needs (alarm latency target 1.5 s, in-service faults
+within 60 s; the debounce is in seconds, ``verdict.raise_s``) and costs a quarter of the 250-tick
+rate it replaced. ``analyze`` drives the same class, so offline and live judge the same samples.
+
+:meth:`estimates` is cached until the next :meth:`step` / reset / restore (a core ``estimates()``
+call costs about 0.7 ms), so the diagnosis, the publication and the snapshot share one. Any object with
 ``step / estimates / state_dict / load_state_dict`` can stand in for the core.
 """
 
@@ -20,7 +26,7 @@ log = logging.getLogger(__name__)
 
 
 class Processing:
-    def __init__(self, config, core=None, diagnose: bool = True, diagnosis_interval_ticks: int = 250):
+    def __init__(self, config, core=None, diagnose: bool = True, diagnosis_interval_ticks: int | None = None):
         self.config = config
         if core is None:
             from ..core import MonitoringCore
@@ -39,11 +45,18 @@ class Processing:
                                              channel_modules=self.diagnoser.channel_modules)
             except ImportError as e:  # diagnosis not in this build
                 log.warning("diagnosis unavailable (%s): no alarms", e)
+        if diagnosis_interval_ticks is None:  # one second of samples
+            diagnosis_interval_ticks = int(round(float(config.can.sample_rate_hz)))
         self.interval = int(diagnosis_interval_ticks)
+        if self.interval < 1:
+            raise ValueError(f"diagnosis_interval_ticks must be >= 1 (got {diagnosis_interval_ticks!r})")
         self._next_diag: int | None = None
         self.sample_index = -1
+        self._version = 0  # bumped whenever the core state changes (estimates cache key)
+        self._cached: tuple[int, int, list] | None = None  # (version, sample_index, estimates)
 
     def step(self, block) -> None:
+        self._version += 1
         self.core.step(self._mask_faulty(block))
         if self.sensors is not None:
             before = self.sensors.ticks_in_window
@@ -76,6 +89,7 @@ class Processing:
             for m in modules:
                 if m.key in snap and cols & set(np.asarray(needs[m.key][1]).tolist()):
                     rls_state, known = snap[m.key]
+                    self._version += 1
                     m.rls.load_state_dict(rls_state)
                     m.known_acc[...] = known
                     log.info("sensor fault on %s: %s rolled back to before its first bad window",
@@ -115,16 +129,31 @@ class Processing:
         if self.diagnoser is None:
             return []
         self._next_diag = (self.sample_index // self.interval + 1) * self.interval
-        events = self.diagnoser.update(self.core.estimates(), self.sample_index, utc=utc, sensor_report=self.report)
+        ests = self.estimates()
+        events = self.diagnoser.update(ests, self.sample_index, utc=utc, sensor_report=self.report)
         for ev in events:
             req = getattr(ev, "reset_request", None)
             if req:
                 for module in req.get("modules", ()) or (None,):
-                    self.core.reset(bogie=req.get("bogie"), module=module)
+                    self._reset_core(req.get("bogie"), module)
         return events
 
+    def _reset_core(self, bogie, module) -> None:
+        self._version += 1
+        self.core.reset(bogie=bogie, module=module)
+
+    def invalidate(self) -> None:
+        """The core was stepped or changed without :meth:`step` (benchmarks): drop the cache."""
+        self._version += 1
+
     def estimates(self) -> list:
-        return self.core.estimates()
+        """The core's estimates of its current state (cached until the state changes)."""
+        c = self._cached
+        if c is not None and c[0] == self._version and c[1] == self.sample_index:
+            return c[2]
+        ests = self.core.estimates()
+        self._cached = (self._version, self.sample_index, ests)
+        return ests
 
     def alarms(self) -> list:
         return self.diagnoser.active_alarms() if self.diagnoser is not None else []
@@ -156,7 +185,7 @@ class Processing:
         req = getattr(ev, "reset_request", None)
         if req:
             for module in req.get("modules", ()) or (None,):
-                self.core.reset(bogie=req.get("bogie"), module=module)
+                self._reset_core(req.get("bogie"), module)
         return ev
 
     def state_dict(self) -> dict:
@@ -168,6 +197,7 @@ class Processing:
         return d
 
     def load_state_dict(self, d: dict) -> None:
+        self._version += 1
         self.core.load_state_dict(d["core"])
         if self.diagnoser is not None and "diagnoser" in d:
             self.diagnoser.load_state_dict(d["diagnoser"])

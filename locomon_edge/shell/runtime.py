@@ -221,6 +221,8 @@ class Daemon:
                     self._diagnose()
             if self._pending_raw:
                 self._capture_raw()
+            if self.first_estimate_published_at is None and self.link is not None and self.processing.sample_index >= 0:
+                self.publish_estimates()  # the first estimates right after the first block, not a period later
             self.consecutive_errors = 0
         except Exception:  # noqa: BLE001 - supervised: count, log, and give up if it persists
             self.processing_errors += 1

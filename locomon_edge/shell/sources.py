@@ -267,16 +267,25 @@ class SocketCanSource:
 
 class ReplaySource:
     """Plays a recording into ``handler`` paced by its timestamps / ``speed`` (None = as fast as
-    possible), in slices of ``slice_s`` of recorded time; returns at the end of the file."""
+    possible), in slices of ``slice_s`` of recorded time; returns at the end of the file.
+
+    Paced, a slice is handed over when its last frame is due (``wall0 + (t - t0) / speed``), from a
+    loop timer callback (``call_at``: one loop iteration a slice, no task wake-up and future per
+    slice as ``asyncio.sleep`` has; on this VM a wake-up costs 40-160 us of CPU). The slices are
+    cut on one grid of recorded time for the whole file (a slice never straddles two read
+    batches) and the file is read ``read_frames`` at a time, the bogie index looked up once per
+    read batch. A late slice is handed over at once, with the loop's other work in between."""
 
     def __init__(self, path: str | Path, handler, bus_to_bogie: dict[int, int], speed: float | None = 1.0,
-                 slice_s: float = 0.01):
+                 slice_s: float = 0.01, read_frames: int = 1024):
         self.path = Path(path)
         self.handler = handler
         self.bus_to_bogie = bus_to_bogie
         self.speed = speed
-        self.slice_s = slice_s
+        self.slice_s = float(slice_s)
+        self.read_frames = int(read_frames)
         self.frames = 0
+        self.slices = 0
         self.done = False
         self.lag_s = 0.0
 
@@ -286,34 +295,77 @@ class ReplaySource:
             out[channel == bus] = bi
         return out
 
+    def _slices(self):
+        """(recorded time of the last frame, sub-batch, expected bogie) per slice, in file order."""
+        t0 = None
+        carry = None
+        for batch in iter_frame_batches(self.path, self.read_frames):
+            if not len(batch):
+                continue
+            if carry is not None:
+                batch = FrameBatch.concat([carry, batch])
+                carry = None
+            if t0 is None:
+                t0 = float(batch.timestamp[0])
+            exp = self._expected(batch.channel)
+            cell = np.floor((batch.timestamp - t0) / self.slice_s).astype(np.int64)
+            cuts = np.flatnonzero(cell[1:] != cell[:-1]) + 1
+            starts = [0, *cuts.tolist()]
+            ends = [*cuts.tolist(), len(batch)]
+            last = starts.pop()  # the last cell may go on in the next read batch
+            ends.pop()
+            ts = batch.timestamp
+            for a, b in zip(starts, ends):
+                yield float(ts[b - 1]) - t0, batch.take(slice(a, b)), exp[a:b]
+            carry = batch.take(slice(last, len(batch)))
+        if carry is not None and len(carry):
+            yield float(carry.timestamp[-1]) - t0, carry, self._expected(carry.channel)
+
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        t_rec0 = None
-        wall0 = loop.time()
-        for batch in iter_frame_batches(self.path, 512):
-            if t_rec0 is None and len(batch):
-                t_rec0 = float(batch.timestamp[0])
-            if self.speed is None:
+        if self.speed is None:
+            for batch in iter_frame_batches(self.path, 512):
                 self.frames += len(batch)
+                self.slices += 1
                 self.handler(batch, self._expected(batch.channel))
                 await asyncio.sleep(0)
-                continue
-            edges = np.searchsorted(batch.timestamp,
-                                    np.arange(batch.timestamp[0], batch.timestamp[-1] + self.slice_s, self.slice_s),
-                                    side="right")
-            start = 0
-            for end in list(edges) + [len(batch)]:
-                if end <= start:
-                    continue
-                part = batch.take(slice(start, end))
-                start = end
-                due = wall0 + (float(part.timestamp[-1]) - t_rec0) / self.speed
-                delay = due - loop.time()
-                if delay > 0:
-                    await asyncio.sleep(delay)
+            self.done = True
+            return
+        done = loop.create_future()
+        slices = self._slices()
+        wall0 = loop.time()
+        handle = None
+
+        def fire(part=None, exp=None) -> None:
+            nonlocal handle
+            handle = None
+            try:
+                if part is not None:
+                    self.frames += len(part)
+                    self.slices += 1
+                    self.handler(part, exp)
+                item = next(slices, None)
+                if item is None:
+                    self.done = True
+                    if not done.done():
+                        done.set_result(None)
+                    return
+                t_rel, nxt, nexp = item
+                due = wall0 + t_rel / self.speed
+                late = loop.time() - due
+                if late >= 0:
+                    self.lag_s = late
+                    handle = loop.call_soon(fire, nxt, nexp)
                 else:
-                    self.lag_s = -delay
-                    await asyncio.sleep(0)
-                self.frames += len(part)
-                self.handler(part, self._expected(part.channel))
-        self.done = True
+                    handle = loop.call_at(due, fire, nxt, nexp)
+            except BaseException as e:  # noqa: BLE001 - a broken file ends the replay with its error
+                if not done.done():
+                    done.set_exception(e)
+
+        handle = loop.call_soon(fire)
+        try:
+            await done
+        finally:
+            if handle is not None:
+                handle.cancel()
+            slices.close()

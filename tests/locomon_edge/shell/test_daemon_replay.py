@@ -14,6 +14,7 @@ from locomon_edge.canlog import iter_frame_batches
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
 from locomon_edge.shell.checkpoint import read_checkpoint
+from locomon_edge.shell.processing import Processing
 from locomon_edge.shell.runtime import estimate_dict
 from locomon_edge.ticks import BlockGrid, TickAssembler, split_at_diagnosis_instants
 
@@ -29,9 +30,12 @@ def direct_run(config, log, batch_size=512, grid_ticks=10):
     grid = BlockGrid(grid_ticks)
     core = MonitoringCore(config)
     n = 0
-    def cut(blocks):  # the daemon also cuts merged blocks at its diagnosis instants (every 250 ticks)
+    interval = Processing(config, core=core, diagnose=False).interval  # the daemon's (1 s of samples)
+    assert interval == int(config.can.sample_rate_hz)
+
+    def cut(blocks):  # the daemon also cuts merged blocks at its diagnosis instants
         for blk in blocks:
-            yield from split_at_diagnosis_instants(blk, 250, grid_ticks)
+            yield from split_at_diagnosis_instants(blk, interval, grid_ticks)
 
     for batch in iter_frame_batches(log, batch_size):
         for blk in cut(grid.push(asm.push(batch))):

@@ -126,3 +126,65 @@ def test_check_rearms_a_reader_that_stopped_firing():
     a.close()
     b.close()
     assert sum(len(x) for x in got) == 6
+
+
+def _replay(path, speed, slice_s=0.01, read_frames=64):
+    import asyncio
+    import time
+
+    from locomon_edge.shell.sources import ReplaySource
+
+    calls = []
+
+    def handler(batch, expected):
+        calls.append((time.monotonic(), batch, expected.copy()))
+
+    async def main():
+        src = ReplaySource(path, handler, {0: 0, 1: 1}, speed, slice_s=slice_s, read_frames=read_frames)
+        t0 = time.monotonic()
+        await src.run()
+        return src, t0
+
+    src, t0 = asyncio.run(main())
+    return src, t0, calls
+
+
+def test_paced_replay_hands_every_frame_once_in_grid_slices_not_before_due(tmp_path):
+    """Every frame once, in file order; a slice never spans two cells of the 10 ms grid of recorded
+    time (even across read batches: read_frames=64 is not a multiple of a cell's 20 frames); a slice
+    is handed over no earlier than its last frame is due; bogie index from the bus number."""
+    from locomon_edge.canlog import read_frames
+
+    from .conftest import synthetic_recording
+
+    log = synthetic_recording(tmp_path / "r.blf", 0.6)
+    want = read_frames(log)
+    speed = 4.0
+    src, t0, calls = _replay(log, speed)
+    assert src.done and src.frames == len(want) and src.slices == len(calls)
+    got_ts = np.concatenate([b.timestamp for _, b, _ in calls])
+    np.testing.assert_array_equal(got_ts, want.timestamp)
+    np.testing.assert_array_equal(np.concatenate([b.data for _, b, _ in calls]), want.data)
+    rec0 = float(want.timestamp[0])
+    cells = [np.unique(np.floor((b.timestamp - rec0) / 0.01)) for _, b, _ in calls]
+    assert all(len(c) == 1 for c in cells)
+    assert len(calls) == len(np.unique(np.concatenate(cells)))  # one slice per cell
+    for t_call, b, exp in calls:
+        np.testing.assert_array_equal(exp, np.where(b.channel == 0, 0, np.where(b.channel == 1, 1, -1)))
+        due = (float(b.timestamp[-1]) - rec0) / speed
+        assert t_call - t0 >= due - 0.002  # loop clock granularity
+
+
+def test_replay_at_max_speed_and_a_missing_file(tmp_path):
+    import pytest
+
+    from locomon_edge.canlog import read_frames
+    from locomon_edge.errors import InputError
+
+    from .conftest import synthetic_recording
+
+    log = synthetic_recording(tmp_path / "r.blf", 0.3)
+    src, _, calls = _replay(log, None)
+    assert src.done and src.frames == len(read_frames(log)) == sum(len(b) for _, b, _ in calls)
+    with pytest.raises(InputError):
+        _replay(tmp_path / "missing.blf", 1.0)
