@@ -12,6 +12,7 @@ import resource
 import signal
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -114,6 +115,13 @@ class Daemon:
         self._pending_raw: list[tuple[int, int, int]] = []  # (alarm seq, first, last sample)
         self._last_active_json = None
         self.first_estimate_published_at = None
+        # continuing after a restart (see _plan_continuation): the replay of the checkpoint's own
+        # recording drops the ticks up to its sample index; live frames get an index offset
+        self._replay_id = None
+        self._resume_after: int | None = None
+        self._index_floor: tuple[int, float | None] | None = None
+        self._index_offset = 0
+        self._first_block = True
 
     # -- building -----------------------------------------------------------------------------
     def _build(self) -> None:
@@ -172,14 +180,118 @@ class Daemon:
             self.restore_info = {"restored": True, "reason": None, "sample_index": meta.get("sample_index"),
                                  "written_utc": meta.get("written_utc")}
             log.info("restored checkpoint of sample %s", meta.get("sample_index"))
+            self._plan_continuation(meta)
         else:
             self.restore_info = {"restored": False, "reason": why}
             log.warning("starting fresh: %s", why)
+
+    @staticmethod
+    def replay_identity(path) -> dict:
+        """What names a recording in a checkpoint: resolved path, size and modification time."""
+        p = Path(path).resolve()
+        st = p.stat()
+        return {"path": str(p), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+    def _plan_continuation(self, meta: dict) -> None:
+        """After a restored checkpoint of sample S the stream continues after S.
+
+        Replay of the recording the checkpoint was made from (same path, size, mtime): the ticks up
+        to S are dropped (they are in the restored state) and, when the first kept tick is S + 1,
+        the block is not a reset, so the filters continue from their checkpointed state: a run
+        killed and restarted any number of times ends where an uninterrupted one does. Live (or
+        another recording): the 16-bit counters restart the assembler's index near 0, so the
+        first frame's index is moved by a multiple of 2^16 to the one nearest to S plus the
+        downtime (system clock; at least S + 1): indices never go back after a power cut."""
+        si = meta.get("sample_index")
+        if si is None or int(si) < 0:
+            return
+        si = int(si)
+        # the diagnosis instants go on from S (Processing starts counting at its first block)
+        self.processing.sample_index = si
+        self.processing.due()
+        if self._replay_id is not None and meta.get("replay") == self._replay_id:
+            self._resume_after = si
+            log.info("replay resumes after sample %d (the checkpoint's)", si)
+        else:
+            self._index_floor = (si, meta.get("written_utc"))
+
+    def _choose_index_offset(self, head: int) -> None:
+        floor, written = self._index_floor
+        self._index_floor = None
+        gap = 1
+        if written is not None:
+            gap = max(1, int(round((time.time() - float(written)) * self.rate)))
+        want = floor + gap
+        off = int(round((want - head) / 65536.0)) * 65536
+        while head + off <= floor:
+            off += 65536
+        self._index_offset = off
+        log.info("sample index continues after %d: counters offset by %d (%d x 2^16)", floor, off, off // 65536)
+
+    def _continue_index(self, blocks: list) -> list:
+        """Apply the restart continuation (see :meth:`_plan_continuation`) to assembled blocks."""
+        out = []
+        for b in blocks:
+            first_ever, self._first_block = self._first_block, False
+            if self._index_offset:
+                b = TickBlock(b.sample_index + self._index_offset, b.values, b.valid, b.status, b.reset)
+            if self._resume_after is not None:
+                s = self._resume_after
+                keep = b.sample_index > s
+                if not keep.any():
+                    continue
+                k0 = int(np.argmax(keep))
+                reset = b.reset
+                if k0 > 0 or first_ever:  # the block's reset flag is about a start already processed (or ours)
+                    reset = int(b.sample_index[k0]) != s + 1
+                b = TickBlock(b.sample_index[k0:], b.values[k0:], b.valid[k0:], b.status[k0:], bool(reset))
+                self._resume_after = None
+            out.append(b)
+        return out
+
+    def _reconcile_alarms(self, book) -> int:
+        """The outbox is the record of what the depot was told. Alarm events in it that are newer
+        than the restored checkpoint (sequence >= the book's next one: raised, updated, cleared
+        between the checkpoint and the cut) are applied to the alarm book, so a fault raised
+        before the cut is not raised again under a new id after it. Raw windows the cut lost
+        are captured again from the samples the restarted daemon sees. Returns events applied."""
+        from ..diagnosis.alarms import Alarm
+
+        n0 = book.next_sequence
+        frm, applied = 0, 0
+        while True:
+            page = self.outbox.read_page(frm, None, ("alarm",))
+            for rec in page["records"]:
+                ev = (rec.get("payload") or {}).get("event") or {}
+                seq = int(ev.get("sequence") or 0)
+                if seq < n0 or not ev.get("alarm"):
+                    continue
+                try:
+                    alarm = Alarm.from_dict(ev["alarm"])
+                except (KeyError, TypeError, ValueError) as e:
+                    log.warning("outbox alarm record %s not applied: %s", rec.get("seq"), e)
+                    continue
+                book.alarms[alarm.id] = alarm
+                book.next_sequence = max(book.next_sequence, seq + 1)
+                applied += 1
+                if ev.get("event") == "raised" and self.outbox.read_raw_window(int(rec["seq"])) is None:
+                    d = self.shell.daemon
+                    trig = int(alarm.last_seen.sample_index)
+                    first = trig - int(d.raw_pre_trigger_s * self.rate)
+                    self._pending_raw.append((int(rec["seq"]), first, first + int(d.raw_window_s * self.rate) - 1))
+            if not page["more"]:
+                break
+            frm = page["next"]
+        if applied:
+            log.info("%d alarm events newer than the checkpoint applied from the outbox", applied)
+        return applied
 
     def _resume_alarm_numbering(self) -> None:
         """Alarm ids and event sequence numbers never repeat on a vehicle: after a power cut the
         checkpoint may predate the last alarms (or be missing), but the outbox has them."""
         book = getattr(self.processing.diagnoser, "book", None)
+        if book is not None and self.restore_info.get("restored"):
+            self._reconcile_alarms(book)
         last = self.outbox.last_payload("alarm")
         if book is None or not last:
             return
@@ -205,8 +317,15 @@ class Daemon:
         t_arr = time.monotonic()
         self._frames_since += len(batch)
         try:
-            blocks = self.grid.push(self.assembler.push(batch, expected_bogie))
+            blocks = self.assembler.push(batch, expected_bogie)
             head = self.assembler.head_index
+            if head is not None:
+                if self._index_floor is not None:
+                    self._choose_index_offset(head)
+                head += self._index_offset
+            if self._resume_after is not None or self._index_offset:
+                blocks = self._continue_index(blocks)
+            blocks = self.grid.push(blocks)
             if head is not None:
                 self._mark_arrival(head, t_arr, float(batch.timestamp.max()))
             for blk in self._at_diagnosis_instants(blocks):
@@ -392,7 +511,8 @@ class Daemon:
         state = self.processing.state_dict()  # consistent copy taken on the loop thread
         state = _copy_arrays(state)
         meta = {"config_hash": self.cfg.config_hash, "software_version": __version__,
-                "sample_index": self.processing.sample_index, "utc": self.utc_of(self.processing.sample_index)}
+                "sample_index": self.processing.sample_index, "utc": self.utc_of(self.processing.sample_index),
+                "replay": self._replay_id}
         await asyncio.to_thread(write_checkpoint, self.shell.daemon.state_dir, state, meta)
         self.last_checkpoint_utc = time.time()
 
@@ -489,6 +609,11 @@ class Daemon:
         self._loop_lag = 0.0
         self._clock_sync = False if self.opts.replay else clock_synchronised()
         self.notifier.status("compiling")
+        if self.opts.replay:
+            try:
+                self._replay_id = self.replay_identity(self.opts.replay)
+            except OSError:  # the replay source reports a missing file itself
+                self._replay_id = None
         self._build()
         warm = self._warm_up()
         log.info("kernels ready in %.2f s", warm)
@@ -539,7 +664,10 @@ class Daemon:
                 if t is not stop_wait and t.exception() is not None:
                     raise t.exception()
             if self.replay is not None and self.replay.done:
-                for blk in self._at_diagnosis_instants(self.grid.push(self.assembler.flush()) + self.grid.flush()):
+                tail = self.assembler.flush()
+                if self._resume_after is not None or self._index_offset:
+                    tail = self._continue_index(tail)
+                for blk in self._at_diagnosis_instants(self.grid.push(tail) + self.grid.flush()):
                     self.processing.step(blk)
                     self.raw.add(blk)
                     if self.processing.due():
