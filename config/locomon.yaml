@@ -387,6 +387,7 @@ modules:
 daemon:
   state_dir: /var/lib/locomon-edge      # checkpoint, outbox, numba cache; `--state-dir` overrides
   max_bridge_ms: 50                     # frame gaps up to this are bridged (flagged, kept out of the RLS)
+  short_gap_ms: 3                       # a lost stretch up to this is gated by itself, no gap_settle_s after it
   align_wait_ms: 20                     # a tick missing a bus's frame is emitted once that bus is 20 ms past it
   silent_ms: 1000                       # a bus silent this long no longer holds back the other bus's ticks
   block_ms: 10                          # the core runs on blocks cut on this grid of the sample clock

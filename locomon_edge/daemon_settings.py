@@ -13,11 +13,22 @@ from pathlib import Path
 
 from ._validate import Problems, Section
 
+SHORT_GAP_MS = 3.0  # default of daemon.short_gap_ms
+
+
+def short_gap_s(config) -> float:
+    """``daemon.short_gap_ms`` in seconds (the default when the config has no shell settings):
+    invalid stretches up to this long are gated themselves, without ``gap_settle_s`` after them."""
+    shell = getattr(config, "shell", None)
+    return (SHORT_GAP_MS if shell is None else float(shell.daemon.short_gap_ms)) / 1000.0
+
 
 @dataclass(frozen=True)
 class DaemonSettings:
     state_dir: Path  # checkpoint, outbox, numba cache (systemd: StateDirectory)
     max_bridge_ms: float  # bridge frame gaps up to this long (flagged invalid); longer -> reset
+    short_gap_ms: float  # a lost/invalid stretch up to this long is kept out of the RLS by itself, with no
+    # ``signal_chain.gap_settle_s`` after it (a lone lost frame must not gate half a second)
     align_wait_ms: float  # a tick missing a bus's frame is emitted once that bus is this far past it
     silent_ms: float  # a bus without frames this long no longer holds back the other's ticks
     block_ms: float  # the core is stepped on blocks cut on this grid of the sample clock
@@ -64,6 +75,7 @@ def parse_daemon_settings(daemon: dict, zenoh: dict, outbox: dict, base: Path, p
     ds = DaemonSettings(
         state_dir=state if state.is_absolute() else (base / state).resolve(),
         max_bridge_ms=d.float("max_bridge_ms", 50.0, min=0.0, max=10_000.0),
+        short_gap_ms=d.float("short_gap_ms", SHORT_GAP_MS, min=0.0, max=1000.0),
         align_wait_ms=d.float("align_wait_ms", 20.0, min=1.0, max=2000.0),
         block_ms=d.float("block_ms", 10.0, min=1.0, max=1000.0),
         silent_ms=d.float("silent_ms", 1000.0, min=10.0, max=60_000.0),
@@ -75,6 +87,9 @@ def parse_daemon_settings(daemon: dict, zenoh: dict, outbox: dict, base: Path, p
         raw_pre_trigger_s=d.float("raw_pre_trigger_s", 20.0, min=0.0),
         max_frames_per_read=d.int("max_frames_per_read", 512, min=1, max=100_000),
     )
+    if ds.short_gap_ms > ds.max_bridge_ms:
+        d.error("short_gap_ms", f"must not exceed max_bridge_ms ({ds.max_bridge_ms:g} ms): a longer gap resets the "
+                f"filters (got {ds.short_gap_ms!r})")
     if ds.raw_pre_trigger_s > ds.raw_window_s:
         d.error("raw_pre_trigger_s", f"must not exceed raw_window_s ({ds.raw_window_s}) (got {ds.raw_pre_trigger_s})")
     d.reject_unknown()
