@@ -138,10 +138,12 @@ def soak(minutes: float, recording: Path | None = None, log=print, block_ticks: 
                     f"{1e3 * np.percentile(lat[max(0, n_lat - 6000):n_lat], 99):.2f} ms, behind {behind}")
             next_rss += 10.0
     rss.append((time.monotonic() - t_start, rss_mib()))
-    per_min = int(60 / period)
+    # first and last window: a minute, or a third of a shorter run (so that they never overlap)
+    win_s = min(60.0, max(period, minutes * 60.0 / 3.0))
+    per_win = max(1, int(round(win_s / period)))
     lat_ms = lat[:n_lat] * 1e3
-    first, last = lat_ms[:per_min], lat_ms[-per_min:]
-    base = next((r for t, r in rss if t >= 60.0), rss[0][1])
+    first, last = lat_ms[:per_win], lat_ms[-per_win:]
+    base = next((r for t, r in rss if t >= win_s), rss[0][1])
     h = chain.assembler.health()
 
     def stats(a):
@@ -154,6 +156,8 @@ def soak(minutes: float, recording: Path | None = None, log=print, block_ticks: 
         "rss_growth_mib": round(rss[-1][1] - base, 2), "rss_series": [(round(t, 1), round(r, 1)) for t, r in rss],
         "latency_ms_first_minute": stats(first), "latency_ms_last_minute": stats(last),
         "latency_p99_drift_ms": round(float(np.percentile(last, 99) - np.percentile(first, 99)), 3),
+        "latency_p50_drift_ms": round(float(np.percentile(last, 50) - np.percentile(first, 50)), 3),
+        "window_s": round(win_s, 1),
         "fell_behind_0_5_s": behind, "period_ms": period * 1e3,
         "ticks_out": h["ticks_out"], "lost_ticks": sum(b["lost_ticks"] for b in h["bogies"].values()),
         "bad_frames": sum(h["bad_frames"].values()), "alarm_events": len(chain.events),
@@ -162,7 +166,7 @@ def soak(minutes: float, recording: Path | None = None, log=print, block_ticks: 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=5.0)
+    p.add_argument("--minutes", type=float, default=5.0, help="run length (CI: 5; README figure: 60)")
     p.add_argument("--recording", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--max-rss-growth-mib", type=float, default=5.0)
@@ -176,9 +180,12 @@ def main(argv=None) -> int:
     print(json.dumps(short, indent=2))
     ok = rep["rss_growth_mib"] <= a.max_rss_growth_mib and rep["lost_ticks"] == 0
     ok = ok and (rep["fell_behind_0_5_s"] == 0 or not a.strict_realtime)
-    print(f"{'PASS' if ok else 'FAIL'}: {rep['minutes']} min at 1 kHz, RSS growth {rep['rss_growth_mib']} MiB "
-          f"(limit {a.max_rss_growth_mib}), latency p99 {rep['latency_ms_first_minute']['p99']} -> "
-          f"{rep['latency_ms_last_minute']['p99']} ms")
+    f, l_ = rep["latency_ms_first_minute"], rep["latency_ms_last_minute"]
+    print(f"{'PASS' if ok else 'FAIL'}: {rep['minutes']} min at 1 kHz ({rep['ticks']} ticks, {rep['lost_ticks']} lost), "
+          f"RSS {rep['rss_mib_after_1_min']} -> {rep['rss_mib_end']} MiB, growth {rep['rss_growth_mib']} MiB "
+          f"(limit {a.max_rss_growth_mib}); latency drift (first -> last {rep['window_s']:g} s) p50 {f['p50']} -> "
+          f"{l_['p50']} ms ({rep['latency_p50_drift_ms']:+g}), p99 {f['p99']} -> {l_['p99']} ms "
+          f"({rep['latency_p99_drift_ms']:+g}); behind real time > 0.5 s: {rep['fell_behind_0_5_s']} batches")
     return 0 if ok else 1
 
 
