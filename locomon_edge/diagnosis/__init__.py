@@ -44,7 +44,7 @@ from .alarms import (
     Seen,
 )
 from .health import FAULT, SETTLING, HealthTracker, Judgement
-from .isolation import Family, element_kind, estimate_key, estimate_property, families, isolate
+from .isolation import Family, FamilyCache, element_kind, estimate_key, estimate_property, isolate
 from .sensors import SensorMonitor, SensorReport, default_channel_modules, self_test
 from .settings import DiagnosisSettings, parse_diagnosis
 from .tracking import WindowTracker
@@ -149,6 +149,7 @@ class Diagnoser:
         self.window = (WindowTracker(tr.window_s, tr.z_change, tr.confirm_evaluations, self.sample_rate_hz)
                        if tr.enabled else None)
         self.hold_reasons: tuple[str, ...] = ()
+        self._families = FamilyCache()
 
     # -- public API ------------------------------------------------------------------------
     def update(
@@ -181,7 +182,7 @@ class Diagnoser:
                          else e for e in estimates]
         frozen_modules = self._sensor_alarms(estimates, sensor_report, seen, events)
         held = self._gate(int(sample_index), speed_mps, conditions)
-        for fam in families(estimates):
+        for fam in self._families(estimates):
             self._judge_family(fam, seen, held, frozen_modules, events)
         return events
 

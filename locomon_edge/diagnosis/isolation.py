@@ -113,6 +113,26 @@ class Isolation:
     resolved: bool  # True when the named group is smaller than the family
 
 
+class FamilyCache:
+    """:func:`families` for a stream whose record layout repeats call after call (the core
+    publishes the same records every time): the grouping is computed once per layout (bogie,
+    quantity, name, module, elements, identifiable of every record) and reused."""
+
+    def __init__(self) -> None:
+        self._signature: tuple | None = None
+        self._layout: list[tuple[str, str, str, str, str, tuple[str, ...], tuple[int, ...]]] = []
+
+    def __call__(self, estimates: Sequence[ParameterEstimate]) -> list[Family]:
+        sig = tuple((e.bogie, e.module, e.name, e.quantity, e.elements, e.identifiable, e.unit) for e in estimates)
+        if sig != self._signature:
+            index = {id(e): i for i, e in enumerate(estimates)}
+            self._layout = [(f.key, f.bogie, f.quantity, f.kind, f.prop, f.elements,
+                             tuple(index[id(e)] for e in f.estimates)) for f in families(estimates)]
+            self._signature = sig
+        return [Family(key, bogie, quantity, kind, prop, elements, [estimates[i] for i in members])
+                for key, bogie, quantity, kind, prop, elements, members in self._layout]
+
+
 def families(estimates: Iterable[ParameterEstimate]) -> list[Family]:
     """Group identifiable estimates into families (connected components over shared elements,
     per bogie and quantity). Non-identifiable estimates are left out."""
@@ -168,6 +188,29 @@ def element_nominals(fam: Family, fallback: Mapping[str, float] | None = None) -
     return k
 
 
+_ROWS_CACHE: dict[tuple, list[list[float]]] = {}
+
+
+def _prediction_rows(fam: Family, nominals: Mapping[str, float] | None, idx: Mapping[str, int]) -> list[list[float]]:
+    """p_j(e) = c_je k_e for every member j (a row over fam.elements); depends only on the
+    family's layout, its records' references and the nominals, so it is cached on those."""
+    key = (fam.key, tuple((e.name, e.module, e.elements, e.reference) for e in fam.estimates),
+           tuple(sorted(nominals.items())) if nominals else None)
+    rows = _ROWS_CACHE.get(key)
+    if rows is None:
+        k = element_nominals(fam, nominals)
+        rows = []
+        for e in fam.estimates:
+            row = [0.0] * len(fam.elements)
+            for x, c in zip(e.elements, coefficients(e)):
+                row[idx[x]] = float(c) * k[x]
+            rows.append(row)
+        if len(_ROWS_CACHE) > 4096:  # bounded: layouts do not change in service
+            _ROWS_CACHE.clear()
+        _ROWS_CACHE[key] = rows
+    return rows
+
+
 def isolate(
     fam: Family,
     evidence_chi2: float,
@@ -180,19 +223,16 @@ def isolate(
     ``references`` overrides ``reference`` per estimate key (re-baselined values). Returns None
     when no member has a finite, positive std. Plain Python: the systems are tiny (<= 4 elements,
     a few estimates) and numpy's per-call overhead would dominate."""
-    k = element_nominals(fam, nominals)
     idx = {x: i for i, x in enumerate(fam.elements)}
     n_el = len(fam.elements)
+    all_rows = _prediction_rows(fam, nominals, idx)
     rows: list[list[float]] = []
     d: list[float] = []
     w: list[float] = []
-    for e in fam.estimates:
+    for e, row in zip(fam.estimates, all_rows):
         ref = references.get(estimate_key(e), e.reference) if references else e.reference
         if not (math.isfinite(e.estimate) and math.isfinite(e.std) and e.std > 0 and math.isfinite(ref)):
             continue
-        row = [0.0] * n_el
-        for x, c in zip(e.elements, coefficients(e)):
-            row[idx[x]] = float(c) * k[x]  # p_j(e) = c_je k_e
         rows.append(row)
         d.append(e.estimate - ref)
         w.append(1.0 / e.std**2)
