@@ -69,3 +69,22 @@ def test_the_two_bogies_are_separate_families():
     assert [f.bogie for f in fams] == ["A", "B"]
     assert isolate(fams[0], 25, 9).components == ("A.secondary_spring.FR",)
     assert isolate(fams[1], 25, 9).ratio == pytest.approx(1.0)
+
+
+def _view(fams):
+    return [(f.key, f.kind, f.prop, [(e.name, e.estimate) for e in f.estimates]) for f in fams]
+
+
+def test_family_cache_matches_families_and_follows_a_new_record_layout():
+    from locomon_edge.diagnosis.isolation import FamilyCache
+
+    cache = FamilyCache()
+    first = ksz_combinations({"FR": 2.0}) + [csx(0.5), kpy1(1.0), kpy1(1.1, module="yaw"), cpz()]
+    assert _view(cache(first)) == _view(families(first))
+    # same layout, new values: the values are the new ones
+    second = ksz_combinations({"RL": 0.5}) + [csx(0.9), kpy1(1.0), kpy1(1.2, module="yaw"), cpz(ratio=0.2)]
+    assert _view(cache(second)) == _view(families(second))
+    # a different layout (a record missing, another bogie): regrouped
+    third = ksz_combinations(bogie="B") + [csx(0.9), kpy1(1.0)]
+    assert _view(cache(third)) == _view(families(third))
+    assert len(cache(third)) != len(cache(second))
