@@ -1,13 +1,16 @@
 """Acceptance table of the estimation core (issue 3), generated, not typed.
 
     python tools/accuracy_table.py [--work DIR] [--duration-s S] [--reuse] [--no-readme] [--json OUT.json]
+                                   [--systematic-draws K]
 
 Simulates (with the default sensor errors on) `fault-free` (track seeds 1 and 2) and
 `paper-fault-case` (plus, as one-line quasi-static checks, `curve-left-r600` and
 `traction-braking`), every fitted channel of the `recommended` layout recorded, then runs
-``analyze`` with both layouts (`paper` uses its subset of the channels) and the ground-truth
-drive (tools/truth_drive.py) on each run, plus the effect of a 2 % error in the configured frame
-mass and yaw inertia. Writes a JSON file and the markdown tables into README.md between the
+``analyze`` with both layouts (`paper` uses its subset of the channels), each without and with
+the run's commissioning record (``commissioning.yaml``, which the simulator writes: the sensor
+gains and positions its installation's tilt/flip test and survey would give; config key
+``commissioning.file``), and the ground-truth drive (tools/truth_drive.py) on each run, plus the
+effect of a 2 % error in the configured frame mass and yaw inertia. Writes a JSON file and the markdown tables into README.md between the
 ``<!-- accuracy-table:begin -->`` and ``<!-- accuracy-table:end -->`` markers.
 
 Bounds (issue 3 "Acceptance"): |error_pct| <= 3 for the strong-signal parameters (Kpx, end-axle
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -61,7 +65,7 @@ def simulate(case_dir: Path, scenario: str, overrides: dict, duration_s: float |
     from simulator.run import write_outputs
     from simulator.scenario import load_scenario
 
-    if reuse and (case_dir / "truth.json").is_file() and (case_dir / "channels.npz").is_file():
+    if reuse and all((case_dir / f).is_file() for f in ("truth.json", "channels.npz", "commissioning.yaml")):
         return 0.0
     ov = dict(overrides, layout="recommended")
     if duration_s:
@@ -83,44 +87,111 @@ def entries(report: dict) -> dict:
     return out
 
 
-def run(work: Path, duration_s: float | None, reuse: bool) -> dict:
-    from locomon_edge.analyze import analyze, load_truth
+# analysed variants: (report key, layout, with the run's commissioning record)
+VARIANTS = (("recommended", "recommended", False), ("recommended cal", "recommended", True),
+            ("paper", "paper", False), ("paper cal", "paper", True))
+
+
+def config_for(layout: str, commissioning: Path | None, extra: dict | None = None):
     from locomon_edge.config import load_config
+
+    ov = dict(extra or {}, **{"sensors.layout": layout})
+    if commissioning is not None:
+        ov["commissioning.file"] = str(commissioning.resolve())
+    return load_config(None, ov)
+
+
+def perturbed_records(record: Path, draws: int, seed: int = 99) -> list[Path]:
+    """``draws`` copies of a commissioning record with every gain and surveyed point redrawn within the
+    record's own stated 1-sigma uncertainty (one draw per sensor package for the points)."""
+    import numpy as np
+
+    from locomon_edge.config import load_yaml
+
+    base = load_yaml(record)
+    ug = float(base.get("uncertainty", {}).get("gain", 0.0))
+    up = float(base.get("uncertainty", {}).get("position_m", 0.0))
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(draws):
+        rec = {**base, "channels": {}}
+        shift: dict[str, np.ndarray] = {}
+        for name, c in base["channels"].items():
+            c = dict(c)
+            c["gain"] = float(c["gain"] * (1.0 + ug * rng.standard_normal()))
+            if "at_m" in c:
+                pkg = name.rsplit(".", 1)[0]
+                if pkg not in shift:
+                    shift[pkg] = up * rng.standard_normal(3)
+                c["at_m"] = [float(x) for x in np.asarray(c["at_m"], float) + shift[pkg]]
+            rec["channels"][name] = c
+        lines = [f"schema_version: {rec['schema_version']}", f"vehicle_id: {rec['vehicle_id']}",
+                 f"uncertainty: {{gain: {ug!r}, position_m: {up!r}}}", "channels:"]
+        for name, c in rec["channels"].items():
+            at = f", at_m: [{', '.join(repr(x) for x in c['at_m'])}]" if "at_m" in c else ""
+            lines.append(f"  {name}: {{gain: {c['gain']!r}{at}}}")
+        path = record.with_name(f"{record.stem}_draw{k}.yaml")
+        path.write_text("\n".join(lines) + "\n")
+        out.append(path)
+    return out
+
+
+def run(work: Path, duration_s: float | None, reuse: bool, draws: int = 0) -> dict:
+    import numpy as np
+
+    from locomon_edge.analyze import analyze, load_truth
     from truth_drive import truth_drive
 
     results: dict = {"cases": {}, "timing_s": {}}
-    cfg_by_layout = {lay: load_config(None, {"sensors.layout": lay}) for lay in ("recommended", "paper")}
     for label, scenario, ov in CASES:
         d = work / label.replace(" ", "_")
         results["timing_s"][f"simulate {label}"] = simulate(d, scenario, ov, duration_s, reuse)
         truth = load_truth(d / "truth.json")
         case = {"duration_s": truth["duration_s"], "faults": truth.get("faults", []), "reports": {}}
-        for lay, cfg in cfg_by_layout.items():
+        for key, lay, cal in VARIANTS:
+            cfg = config_for(lay, d / "commissioning.yaml" if cal else None)
             t0 = time.perf_counter()
             rep, _, _ = analyze(d / "channels.npz", cfg, truth, progress=False)
-            results["timing_s"][f"analyze {label} {lay}"] = time.perf_counter() - t0
-            case["reports"][lay] = rep
+            results["timing_s"][f"analyze {label} {key}"] = time.perf_counter() - t0
+            case["reports"][key] = rep
         t0 = time.perf_counter()
-        rep, _, _ = truth_drive(d, cfg_by_layout["recommended"], truth_json=truth)
+        rep, _, _ = truth_drive(d, config_for("recommended", None), truth_json=truth)
         results["timing_s"][f"truth-drive {label}"] = time.perf_counter() - t0
         case["reports"]["truth"] = rep
+        if draws:
+            # systematic std: the spread of the calibrated estimates over records redrawn within the
+            # commissioning's stated tolerances, added in quadrature to the random std
+            t0 = time.perf_counter()
+            case["systematic"] = {}
+            for key, lay, cal in VARIANTS:
+                if not cal:
+                    continue
+                vals: dict[str, list[float]] = {}
+                for rec in perturbed_records(d / "commissioning.yaml", draws):
+                    rep, _, _ = analyze(d / "channels.npz", config_for(lay, rec), truth, progress=False)
+                    for (b, m, name), e in entries(rep).items():
+                        vals.setdefault(f"{b}.{m}.{name}", []).append(e["estimate"])
+                case["systematic"][key] = {k: float(np.std(v, ddof=1)) for k, v in vals.items()}
+            results["timing_s"][f"systematic {label} ({draws} draws)"] = time.perf_counter() - t0
         results["cases"][label] = case
     results["extra"] = {}
     for label, scenario, ov in EXTRA_CASES:
         d = work / label.replace(" ", "_")
         results["timing_s"][f"simulate {label}"] = simulate(d, scenario, ov, duration_s, reuse)
         truth = load_truth(d / "truth.json")
-        rep, _, _ = analyze(d / "channels.npz", cfg_by_layout["recommended"], truth, progress=False)
-        results["extra"][label] = {"duration_s": truth["duration_s"], "report": rep}
+        for key, cal in (("", False), (" cal", True)):
+            cfg = config_for("recommended", d / "commissioning.yaml" if cal else None)
+            rep, _, _ = analyze(d / "channels.npz", cfg, truth, progress=False)
+            results["extra"][label + key] = {"duration_s": truth["duration_s"], "report": rep}
     # 2 % error in the configured frame mass and yaw inertia (fault-free, recommended)
     d = work / "fault-free"
     truth = load_truth(d / "truth.json")
-    base = load_config(None, {"sensors.layout": "recommended"})
+    base = config_for("recommended", None)
     m = base.vehicle.bodies["A.bogie_frame"]
     sens = {}
     for label, ov in (("mass +2 %", {"vehicle.bodies.bogie_frame.mass_kg": m.mass_kg * 1.02}),
                       ("yaw inertia +2 %", {"vehicle.bodies.bogie_frame.inertia_kg_m2.yaw": m.inertia_kg_m2[2] * 1.02})):
-        cfg = load_config(None, dict(ov, **{"sensors.layout": "recommended"}))
+        cfg = config_for("recommended", None, ov)
         rep, _, _ = analyze(d / "channels.npz", cfg, truth, progress=False)
         sens[label] = rep
     results["inertia_error"] = sens
@@ -135,62 +206,77 @@ def summarise(results: dict) -> tuple[str, dict]:
     """Markdown tables + a compact JSON summary."""
     lines = []
     summary: dict = {"cases": {}}
+    keys = [k for k, _, _ in VARIANTS]
+    short = {"recommended": "rec", "recommended cal": "rec cal", "paper": "paper", "paper cal": "paper cal"}
+    mark = {None: "", True: "yes", False: "**no**"}
     for label, case in results["cases"].items():
         reps = {k: entries(v) for k, v in case["reports"].items()}
         fault = label == "paper-fault-case"
         lines.append(f"#### {label} ({case['duration_s']:.0f} s, default sensor errors)")
         lines.append("")
-        if fault:
-            lines.append("error_pct of the final estimate (sensor-driven); Δ = sensor-driven − ground-truth-driven error, "
-                         "the quantity the bound applies to; truth = ground-truth-driven error (the paper model's own).")
-            lines.append("")
-            lines.append("| bogie | module | parameter | true | bound | recommended | Δ rec | paper | Δ paper | truth | pass (rec) |")
-            lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
-        else:
-            lines.append("| bogie | module | parameter | true | bound | recommended | paper | truth-driven | pass (rec) | pass (paper) |")
-            lines.append("|---|---|---|---|---|---|---|---|---|---|")
-        counts = {"recommended": [0, 0], "paper": [0, 0]}
+        lines.append("error_pct of the final estimate; *cal* = analysed with the run's commissioning record "
+                     "(measured sensor gains, surveyed positions); truth = ground-truth-driven."
+                     + (" Δ = sensor-driven − ground-truth-driven error, the quantity the bound applies to."
+                        if fault else ""))
+        lines.append("")
+        head = ["bogie", "module", "parameter", "true", "bound"]
+        for k in keys:
+            head.append(short[k])
+            if fault:
+                head.append(f"Δ {short[k]}")
+        head += ["truth"] + [f"pass ({short[k]})" for k in keys]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "---|" * len(head))
+        counts = {k: [0, 0] for k in keys}
         rows = []
         for key, e in reps["recommended"].items():
             b, m, name = key
             bound = bound_of(m, name)
             if not e["identifiable"] and bound is None:
                 continue
-            ep = {lay: reps[lay].get(key, {}).get("error_pct") for lay in ("recommended", "paper", "truth")}
+            ep = {k: reps[k].get(key, {}).get("error_pct") for k in keys + ["truth"]}
             row = {"bogie": b, "module": m, "name": name, "true": e.get("true"), "bound": bound, **ep}
             verdict = {}
-            for lay in ("recommended", "paper"):
-                val = ep[lay]
+            for k in keys:
+                val = ep[k]
                 if fault and val is not None and ep["truth"] is not None:
                     val = val - ep["truth"]
-                    row[f"delta_{lay}"] = val
+                    row[f"delta_{k}"] = val
                 ok = None if (bound is None or val is None) else abs(val) <= bound
-                verdict[lay] = ok
+                verdict[k] = ok
                 if ok is not None:
-                    counts[lay][0 if ok else 1] += 1
+                    counts[k][0 if ok else 1] += 1
             row["pass"] = verdict
             rows.append(row)
             true_s = "—" if e.get("true") is None else f"{e['true']:.4g}"
             bnd = "—" if bound is None else f"±{bound:g}"
-            mark = {None: "", True: "yes", False: "**no**"}
-            if fault:
-                lines.append(f"| {b} | {m} | {name} | {true_s} | {bnd} | {_fmt(ep['recommended'])} | "
-                             f"{_fmt(row.get('delta_recommended'))} | {_fmt(ep['paper'])} | {_fmt(row.get('delta_paper'))} | "
-                             f"{_fmt(ep['truth'])} | {mark[verdict['recommended']]} |")
-            else:
-                lines.append(f"| {b} | {m} | {name} | {true_s} | {bnd} | {_fmt(ep['recommended'])} | {_fmt(ep['paper'])} | "
-                             f"{_fmt(ep['truth'])} | {mark[verdict['recommended']]} | {mark[verdict['paper']]} |")
+            cells = [b, m, name, true_s, bnd]
+            for k in keys:
+                cells.append(_fmt(ep[k]))
+                if fault:
+                    cells.append(_fmt(row.get(f"delta_{k}")))
+            cells += [_fmt(ep["truth"])] + [mark[verdict[k]] for k in keys]
+            lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
-        lines.append(f"Within bounds: recommended {counts['recommended'][0]}/{sum(counts['recommended'])}, "
-                     f"paper {counts['paper'][0]}/{sum(counts['paper'])}.")
+        lines.append("Within bounds: " + ", ".join(f"{k} {counts[k][0]}/{sum(counts[k])}" for k in keys) + ".")
         cover = {}
-        for lay in ("recommended", "paper", "truth"):
-            z = [abs(e["estimate"] - e["true"]) / e["std"] for e in reps[lay].values()
+        for k in keys + ["truth"]:
+            z = [abs(e["estimate"] - e["true"]) / e["std"] for e in reps[k].values()
                  if e["identifiable"] and e.get("true") is not None and e["std"] and e["std"] > 0]
-            cover[lay] = (sum(v <= 2.0 for v in z), len(z))
-        lines.append("Truth within ±2 std: " + ", ".join(f"{lay} {a}/{b}" for lay, (a, b) in cover.items()) + ".")
+            cover[k] = (sum(v <= 2.0 for v in z), len(z))
+        lines.append("Truth within ±2 std: " + ", ".join(f"{k} {a}/{b}" for k, (a, b) in cover.items()) + ".")
+        cover_tot = {}
+        for k, sys_std in case.get("systematic", {}).items():
+            z = [abs(e["estimate"] - e["true"]) / math.hypot(e["std"], sys_std.get(f"{b}.{m}.{name}", 0.0))
+                 for (b, m, name), e in reps[k].items()
+                 if e["identifiable"] and e.get("true") is not None and e["std"] and e["std"] > 0]
+            cover_tot[k] = (sum(v <= 2.0 for v in z), len(z))
+        if cover_tot:
+            lines.append("Truth within ±2 total std (random ⊕ commissioning tolerance, by perturbation): "
+                         + ", ".join(f"{k} {a}/{b}" for k, (a, b) in cover_tot.items()) + ".")
         lines.append("")
-        summary["cases"][label] = {"rows": rows, "within_bounds": counts, "truth_within_2std": cover}
+        summary["cases"][label] = {"rows": rows, "within_bounds": counts, "truth_within_2std": cover,
+                                   "truth_within_2_total_std": cover_tot}
     lines.append("#### Quasi-static checks (recommended layout, same bounds, informational)")
     lines.append("")
     summary["extra"] = {}
@@ -241,9 +327,9 @@ def write_readme(table: str, readme: Path) -> None:
     readme.write_text(text[:a] + "\n" + table + "\n" + text[b:], encoding="utf-8")
 
 
-def main(work: Path, duration_s: float | None, reuse: bool, readme: bool, json_out: Path) -> int:
+def main(work: Path, duration_s: float | None, reuse: bool, readme: bool, json_out: Path, draws: int = 0) -> int:
     t0 = time.perf_counter()
-    results = run(work, duration_s, reuse)
+    results = run(work, duration_s, reuse, draws)
     table, summary = summarise(results)
     summary["timing_s"] = results["timing_s"]
     summary["total_s"] = time.perf_counter() - t0
@@ -263,5 +349,7 @@ if __name__ == "__main__":
     ap.add_argument("--reuse", action="store_true", help="reuse simulated runs found in --work")
     ap.add_argument("--no-readme", action="store_true")
     ap.add_argument("--json", type=Path, default=ROOT / "docs" / "accuracy.json")
+    ap.add_argument("--systematic-draws", type=int, default=6, metavar="K",
+                    help="commissioning records redrawn within their tolerance per run for the systematic std (0: off)")
     a = ap.parse_args()
-    sys.exit(main(a.work, a.duration_s, a.reuse, not a.no_readme, a.json))
+    sys.exit(main(a.work, a.duration_s, a.reuse, not a.no_readme, a.json, a.systematic_draws))

@@ -1,0 +1,61 @@
+"""tools/accuracy_table.py: commissioning-record perturbation and the summary counts (synthetic reports)."""
+
+import numpy as np
+import pytest
+
+from accuracy_table import VARIANTS, perturbed_records, summarise
+from locomon_edge.config import load_config, load_yaml
+
+
+def test_perturbed_records_redraw_within_the_stated_tolerance(tmp_path):
+    cfg = load_config()
+    names = [c.name for c in cfg.vehicle.channels]
+    lines = ["schema_version: 1", f"vehicle_id: {cfg.vehicle.id}", "uncertainty: {gain: 0.002, position_m: 0.001}",
+             "channels:"]
+    for n in names:
+        p = ", ".join(repr(x) for x in cfg.vehicle.channel(n).point_m)
+        lines.append(f"  {n}: {{gain: 1.01, at_m: [{p}]}}")
+    rec = tmp_path / "commissioning.yaml"
+    rec.write_text("\n".join(lines) + "\n")
+    paths = perturbed_records(rec, 4)
+    assert len(paths) == 4 and len(set(paths)) == 4
+    rel, dp = [], []
+    for p in paths:
+        c = load_config(None, {"commissioning.file": str(p)})  # every draw is a valid record
+        d = load_yaml(p)["channels"]
+        rel += [d[n]["gain"] / 1.01 - 1 for n in names]
+        dp += [np.subtract(d[n]["at_m"], cfg.vehicle.channel(n).point_m) for n in names]
+        # one survey shift per sensor package
+        assert c.vehicle.channel("A.axlebox_1L.z").installed_m == c.vehicle.channel("A.axlebox_1L.x").installed_m
+    assert np.std(rel) == pytest.approx(0.002, rel=0.2)
+    assert np.std(dp) == pytest.approx(0.001, rel=0.3)
+
+
+def _report(errs: dict, std: float) -> dict:
+    params = [{"name": n, "identifiable": True, "estimate": 1.0 + e / 100, "true": 1.0, "std": std, "error_pct": e}
+              for n, e in errs.items()]
+    return {"bogies": {"A": {"vertical": {"parameters": [p for p in params if p["name"].startswith("K")],
+                                          "combinations": []},
+                             "lateral": {"parameters": [p for p in params if p["name"] == "Csy"], "combinations": []}}}}
+
+
+def test_summary_counts_bounds_per_variant_and_total_std_coverage():
+    errs = {"recommended": {"Kpz1": 6.0, "Kmz1": 1.0, "Csy": 4.0},
+            "recommended cal": {"Kpz1": 4.0, "Kmz1": 1.0, "Csy": 2.0},
+            "paper": {"Kpz1": 6.0, "Kmz1": 9.0, "Csy": 4.0},
+            "paper cal": {"Kpz1": 1.0, "Kmz1": 1.0, "Csy": 1.0},
+            "truth": {"Kpz1": 0.0, "Kmz1": 0.0, "Csy": 0.0}}
+    reports = {k: _report(v, 0.001) for k, v in errs.items()}
+    sys_std = {"recommended cal": {"A.vertical.Kpz1": 0.03, "A.vertical.Kmz1": 0.0, "A.lateral.Csy": 0.0}}
+    results = {"cases": {"fault-free": {"duration_s": 10.0, "reports": reports, "systematic": sys_std}},
+               "extra": {}, "inertia_error": {"mass +2 %": reports["recommended"],
+                                               "yaw inertia +2 %": reports["recommended"]}}
+    table, summary = summarise(results)
+    c = summary["cases"]["fault-free"]
+    assert c["within_bounds"] == {"recommended": [1, 2], "recommended cal": [3, 0], "paper": [0, 3],
+                                  "paper cal": [3, 0]}
+    assert [k for k, _, _ in VARIANTS] == list(c["within_bounds"])
+    # random std 0.001 covers none of the >= 1 % errors; + 0.03 systematic covers Kpz1 (4 % < 2 x 3 %)
+    assert c["truth_within_2std"]["recommended cal"] == (0, 3)
+    assert c["truth_within_2_total_std"]["recommended cal"] == (1, 3)
+    assert "Within bounds: recommended 1/3, recommended cal 3/3, paper 0/3, paper cal 3/3." in table
