@@ -307,6 +307,18 @@ signal_chain:
   settle_tol: 0.01                      # chain settled when its impulse response is below this fraction of its peak
   gap_settle_s: 0.5                     # ticks gated out of the RLS after a bridged/invalid tick
 
+# Frame plausibility (issue 8, locomon_edge/plausibility.py): a well-formed frame (valid CRC and
+# counter) that physics rules out is blanked like a lost one and counted by reason.
+plausibility:
+  jump_factor: 12.0                     # jump: a channel moves > this x its typical tick-to-tick change ...
+  min_fraction: 0.5                     # ... on at least this fraction of a bogie's channels (also: saturated)
+  tau_s: 1.0                            # memory of the typical change
+  floor_m_s2: 0.001                     # lower bound of the typical change
+  warmup_s: 0.2                         # first ticks: only jumps of a tenth of the range count
+  kinematic_residual_m_s2: 1.0          # redundant channels of a body (carbody): largest normalised residual of
+                                        # the rigid fit above this marks the frame (simulated noise: max 0.08); 0 = off
+  kinematic_residual_tau_s: 1.0         # memory of the residual's slow offset (sensor bias, gain x g)
+
 estimator:
   algorithm: rls                        # rls (the paper's) | bias_compensated (errors in variables)
   forgetting_factor: 1.0                # paper: 1 (growing memory)

@@ -20,6 +20,7 @@ from .daemon_settings import ShellSettings, parse_daemon_settings
 from .diagnosis.settings import DiagnosisSettings, parse_diagnosis
 from .modules import (EstimatorSettings, ModulesSettings, SignalChainSettings, parse_estimator, parse_modules,
                       parse_signal_chain)
+from .plausibility import PlausibilitySettings, parse_plausibility
 
 SCHEMA_VERSION = 1
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "locomon.yaml"
@@ -53,6 +54,7 @@ class Config:
     signal_chain: SignalChainSettings = field(default_factory=SignalChainSettings)  # modules.py
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)  # modules.py
     modules: ModulesSettings | None = field(default=None, hash=False)  # modules.py
+    plausibility: PlausibilitySettings = field(default_factory=PlausibilitySettings)  # plausibility.py
     commissioning: Commissioning | None = field(default=None, hash=False)  # applied to vehicle.channels_all
 
 
@@ -107,7 +109,7 @@ def _parse_commissioning(sec: Section, base: Path, vehicle: Vehicle, problems: P
 
 
 # Sections parsed elsewhere; they must at least be mappings. Their owners validate them.
-OTHER_SECTIONS = ("signal_chain", "estimator", "modules", "diagnosis", "daemon", "zenoh", "outbox")
+OTHER_SECTIONS = ("signal_chain", "estimator", "modules", "diagnosis", "daemon", "zenoh", "outbox", "plausibility")
 
 
 def parse_config(data: Any, path: Path) -> Config:
@@ -143,6 +145,7 @@ def parse_config(data: Any, path: Path) -> Config:
     diagnosis = parse_diagnosis(Section(sections["diagnosis"], "diagnosis", derived), vehicle, derived)
     signal_chain = parse_signal_chain(Section(sections["signal_chain"], "signal_chain", problems), can.sample_rate_hz)
     estimator = parse_estimator(Section(sections["estimator"], "estimator", problems))
+    plausibility = parse_plausibility(Section(sections["plausibility"], "plausibility", problems))
     modules = _parse_modules_guarded(Section(sections["modules"], "modules", derived), vehicle, derived)
     shell = parse_daemon_settings(sections["daemon"], sections["zenoh"], sections["outbox"], base, problems)
     top.reject_unknown()
@@ -150,7 +153,8 @@ def parse_config(data: Any, path: Path) -> Config:
     canon = repr(_canonical(data)) + (repr(_canonical(comm_data)) if comm_data is not None else "")
     digest = hashlib.sha256(canon.encode()).hexdigest()[:16]
     return Config(path, digest, vehicle, can, reference, sections, shell=shell, diagnosis=diagnosis,
-                  signal_chain=signal_chain, estimator=estimator, modules=modules, commissioning=commissioning)
+                  signal_chain=signal_chain, estimator=estimator, modules=modules, commissioning=commissioning,
+                  plausibility=plausibility)
 
 
 def _parse_modules_guarded(sec: Section, vehicle: Vehicle, problems: Problems) -> ModulesSettings | None:

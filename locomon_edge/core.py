@@ -28,8 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import core_kernel as ck
 from .dsp import MotionChain
-from .estimation.rls import RecursiveLeastSquares, TrackingRLS
+from .estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
 from .identifiability import ModuleIdentifiability, analyse_module, resolution
 from .kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos, relative_row
 from .modules import ModuleSpec, element_direction, frame_side, lever, parameter_elements, reference_value
@@ -122,9 +123,12 @@ class _SignalFrontEnd:
 class MonitoringCore:
     """See the module docstring. ``source``: ``"channels"`` (sensors) or ``"motions"`` (truth)."""
 
-    def __init__(self, config, source: str = "channels", baseline: dict | None = None):
+    def __init__(self, config, source: str = "channels", baseline: dict | None = None, fused: bool = True):
         """``baseline``: reference values {"<bogie>.<module>.<name>": value} replacing Table 1
-        (default: read from ``reference.baseline_file`` when the config names one)."""
+        (default: read from ``reference.baseline_file`` when the config names one). ``fused``:
+        run channel blocks through the one-call kernel of :mod:`locomon_edge.core_kernel`
+        (channel source with plain RLS; tracking estimators always take the staged path);
+        False keeps the staged reference path (the fused kernel's twin, same results)."""
         if source not in ("channels", "motions"):
             raise ValueError(f"source must be 'channels' or 'motions' (got {source!r})")
         if config.modules is None:
@@ -177,7 +181,18 @@ class MonitoringCore:
         self.gap_ticks = int(round(sc.gap_settle_s * self.fs_hz))
         self.min_used_ticks = int(round(es.min_used_s * self.fs_hz))
         noise = self._noise_model() if (source == "channels" and es.algorithm == "bias_compensated") else None
-        for bogie, spec, base, elements, refs, inertia in pending:
+        self.fused = bool(fused) and source == "channels" and not es.tracking
+        # the fused kernel updates every module's RLS in one array (each RLS a view into it)
+        rls_offsets = []
+        total = 0
+        for _, spec, *_ in pending:
+            rls_offsets.append(total)
+            total += packed_layout(len(spec.parameters))[-1]
+        self._rls_flat = np.zeros(total)
+        n_known_total = sum(len(spec.known) * len(spec.parameters) for _, spec, *_ in pending)
+        self._known_flat = np.zeros(n_known_total)
+        known_off = 0
+        for mi, (bogie, spec, base, elements, refs, inertia) in enumerate(pending):
             n_p = len(spec.parameters)
             n_k = len(spec.known)
             q_cols = np.arange(base, base + n_p)
@@ -200,13 +215,17 @@ class MonitoringCore:
                                   min_change=np.where(ident.identifiable, es.tracking_min_change_relative, 1e300),
                                   **common)
             else:
+                o = rls_offsets[mi]
                 rls = RecursiveLeastSquares(n_p, es.forgetting_factor, theta0, es.p0_std_relative**2,
-                                            names=spec.names, **common)
+                                            names=spec.names, buffer=self._rls_flat[o:o + packed_layout(n_p)[-1]],
+                                            **common)
             m = ModuleRuntime(bogie, spec, q_cols, slots, base + n_p + n_k, inertia, refs, scale, elements, rls)
             m.known_cols = np.arange(base + n_p, base + n_p + n_k)
             m.known_slots = np.array([0 if k.motion == "displacement" else 1 for k in spec.known], dtype=int)
             m.known_ref = known_refs
-            m.known_acc = np.zeros((n_k, n_p))
+            m.known_acc = self._known_flat[known_off:known_off + n_k * n_p].reshape(n_k, n_p)  # a view
+            m.known_off = known_off
+            known_off += n_k * n_p
             m.slot_index = [(np.nonzero(slots == k)[0], q_cols[slots == k]) for k in (0, 1)]
             if noise is not None:
                 sxx, sxy = noise(m)
@@ -239,9 +258,139 @@ class MonitoringCore:
         self.sample_index = -1
         self.n_ticks = 0
         # well-formed but physically implausible frames are blanked like lost ones (README, robustness)
-        self.plausibility = FramePlausibility(v, self.fs_hz) if source == "channels" else None
+        self.plausibility = (FramePlausibility(v, self.fs_hz, getattr(config, "plausibility", None), self.kin)
+                             if source == "channels" else None)
+        if self.fused:
+            self._build_fused(rls_offsets)
 
     # ------------------------------------------------------------------------------------
+    def _build_fused(self, rls_offsets) -> None:
+        """Index and weight tables of :func:`~locomon_edge.core_kernel.core_block`, built once."""
+        kin, front = self.kin, self.front
+        n_q = len(self.quantity_names)
+
+        def csr(c, cols):
+            return (np.ascontiguousarray(c.indptr, np.int64),
+                    np.ascontiguousarray(np.asarray(cols, np.int64)[c.indices], np.int64),
+                    np.ascontiguousarray(c.data, np.float64))
+
+        self._m_csr = csr(kin._M, kin._M.cols)
+        self._a_csr = csr(kin._Q, kin._Q.cols)
+        qslot = np.full(n_q, 2, np.int64)  # the one slot of the chain each quantity feeds
+        for m in self.modules:
+            qslot[m.q_cols] = m.slots
+            qslot[m.known_cols] = m.known_slots
+            qslot[m.q_out] = 2
+        self._qslot = qslot
+        # N acts on the gravity chain's slot qslot[row] of each angle: column = slot * n_ang + angle
+        g_ptr, g_col, g_dat = csr(kin._N, kin._N.cols)
+        rows = np.repeat(np.arange(n_q), np.diff(g_ptr))
+        self._g_csr = (g_ptr, np.ascontiguousarray(qslot[rows] * kin._N.shape[1] + g_col, np.int64), g_dat)
+        chain = front.chain
+        self._zi = np.ascontiguousarray(chain._zi, np.float64)
+        g = front.gchain
+        if g is not None:
+            if not (np.array_equal(g.integ, chain.integ) and np.array_equal(g.hp, chain.hp)):
+                raise ValueError("fused core: the gravity chain must share the main chain's integrators")
+            self._gsos, self._gsos_state, self._gfo_state = g.sos, g.sos_state, g.fo_state
+        else:
+            self._gsos, self._gsos_state, self._gfo_state = np.zeros((0, 6)), np.zeros((0, 0, 2)), np.zeros((5, 0, 2))
+        n_mod = len(self.modules)
+        tab = np.zeros((n_mod, ck.T_N), np.int64)
+        par_q, par_scale, kn_q, col_idx = [], [], [], []
+        need_bus = np.zeros((n_mod, len(self.bogie_names)), bool)
+        for i, m in enumerate(self.modules):
+            need, cols = self._needs[m.key]
+            need_bus[i, need] = True
+            tab[i, ck.T_NP] = len(m.q_cols)
+            tab[i, ck.T_NK] = len(m.known_cols)
+            tab[i, ck.T_QOUT] = m.q_out
+            tab[i, ck.T_RLS_OFF] = rls_offsets[i]
+            tab[i, ck.T_PAR_OFF] = len(par_q)
+            tab[i, ck.T_KN_OFF] = len(kn_q)
+            tab[i, ck.T_ACC_OFF] = m.known_off
+            tab[i, ck.T_COL_OFF] = len(col_idx)
+            par_q.extend(int(q) for q in m.q_cols)
+            par_scale.extend(float(x) for x in m.scale)
+            kn_q.extend(int(q) for q in m.known_cols)
+            col_idx.extend(int(c) for c in cols)
+            tab[i, ck.T_COL_END] = len(col_idx)
+        self._tab = tab
+        self._need_bus = need_bus
+        self._col_idx = np.array(col_idx, np.int64)
+        self._par_q = np.array(par_q, np.int64)
+        self._par_scale = np.array(par_scale, np.float64)
+        self._kn_q = np.array(kn_q, np.int64)
+        self._inertia = np.array([m.inertia for m in self.modules], np.float64)
+        self._lam = np.array([m.rls.forgetting_factor for m in self.modules], np.float64)
+        self._ctr = np.zeros(ck.K_N, np.int64)
+        self._ctr[ck.K_SETTLE] = self.settle_ticks
+        self._ctr[ck.K_GAP] = self.gap_ticks
+        self._ctr[ck.K_SHORT_GAP] = self.short_gap_ticks
+        self._since_bad_a = np.full(n_mod, 10**12, np.int64)
+        self._gap_run_a = np.zeros(n_mod, np.int64)
+        self._used = np.zeros(n_mod, np.int64)
+        self._per_tick = int(sum(len(m.q_cols) + len(m.known_cols) + 2 for m in self.modules))
+        self._work = np.zeros(0)
+        self._cw = np.zeros(0)
+        self._work_ticks = 0
+        self._grow(256)
+
+    def _grow(self, n_ticks: int) -> None:
+        chain = self.front.chain
+        size = ck.workspace_len(n_ticks, len(self.quantity_names), self._a_csr[0].shape[0] - 1, len(self._last),
+                                chain.sos.shape[0], self._gsos.shape[0], self._per_tick)
+        self._work = np.zeros(size)
+        self._cw = np.zeros(2 * n_ticks)
+        self._work_ticks = n_ticks
+
+    def _fused_to_attrs(self) -> None:
+        """Counters of the fused kernel -> the attributes the staged path and checkpoints use."""
+        self._since_reset = int(self._ctr[ck.K_SINCE_RESET])
+        self._started = bool(self._ctr[ck.K_STARTED])
+        for i, m in enumerate(self.modules):
+            self._since_bad[m.key] = int(self._since_bad_a[i])
+            self._gap_run[m.key] = int(self._gap_run_a[i])
+
+    def _attrs_to_fused(self) -> None:
+        self._ctr[ck.K_SINCE_RESET] = self._since_reset
+        self._ctr[ck.K_STARTED] = int(self._started)
+        for i, m in enumerate(self.modules):
+            self._since_bad_a[i] = self._since_bad[m.key]
+            self._gap_run_a[i] = self._gap_run[m.key]
+
+    def _run_fused(self, sample_index, values, valid, reset: bool) -> None:
+        n = values.shape[0]
+        if n == 0:
+            return
+        if n > self._work_ticks:
+            self._grow(max(n, 2 * self._work_ticks))
+        restart = bool(reset) or not self._ctr[ck.K_STARTED]
+        chain, g = self.front.chain, self.front.gchain
+        code = ck.core_block(
+            values, valid, restart, self._last, *self._m_csr, *self._a_csr, *self._g_csr, self._qslot,
+            chain.sos, self._zi, chain.sos_state, chain.integ, chain.hp, chain.fo_state,
+            self._gsos, self._gsos_state, self._gfo_state,
+            self._ctr, self._since_bad_a, self._gap_run_a, self._need_bus, self._col_idx, self._tab,
+            self._par_q, self._par_scale, self._kn_q, self._inertia, self._lam,
+            self._known_flat, self._rls_flat, self._cw, self._work, self._used)
+        if code < 0:
+            raise RuntimeError(f"fused core kernel: an estimator refused the block (code {code})")
+        if restart:
+            chain.n_ticks = 0
+            if g is not None:
+                g.n_ticks = 0
+        chain.n_ticks += n
+        if g is not None:
+            g.n_ticks += n
+        for m, u in zip(self.modules, self._used.tolist()):
+            if u:
+                m.rls._p_valid = False
+                m.rls._theta_valid = False
+            m.frozen = u == 0
+        self.sample_index = int(sample_index[-1])
+        self.n_ticks += n
+
     def _noise_model(self):
         """Per-tick noise covariance of the scaled regressors and their cross-covariance with Y
         for white channel noise (``sensor_noise_ug_per_sqrt_hz``) through kinematics + chain."""
@@ -396,10 +545,17 @@ class MonitoringCore:
         valid = np.asarray(block.valid, bool).reshape(values.shape[0], -1)
         if valid.shape[1] != len(self.bogie_names):
             raise ValueError(f"TickBlock.valid must be (n, {len(self.bogie_names)}) (got {np.shape(block.valid)})")
-        if self.plausibility is not None:
-            checked = self.plausibility.check(TickBlock(block.sample_index, values, valid, block.status, block.reset))
-            values, valid = checked.values, checked.valid
-        self._run(np.asarray(block.sample_index), values, valid, bool(block.reset))
+        if self.fused:
+            values = np.ascontiguousarray(values, np.float64)
+            valid = np.ascontiguousarray(valid, np.bool_)
+            if self.plausibility is not None:
+                values, valid = self.plausibility.check_arrays(values, valid, bool(block.reset))
+            self._run_fused(block.sample_index, values, valid, bool(block.reset))
+        else:
+            if self.plausibility is not None:
+                checked = self.plausibility.check(TickBlock(block.sample_index, values, valid, block.status, block.reset))
+                values, valid = checked.values, checked.valid
+            self._run(np.asarray(block.sample_index), values, valid, bool(block.reset))
 
     def motion_signals(self, displacement, velocity, acceleration) -> np.ndarray:
         """(n, n_q) inputs of :meth:`step_motions` from true body DOF motions (n, n_dof) in
@@ -458,36 +614,57 @@ class MonitoringCore:
             out[m.key] = (th * m.scale, cov, P)
         return out
 
+    def _estimate_layout(self, m: ModuleRuntime):
+        """Static per-module rows of :meth:`estimates` (built once): parameters, then combinations."""
+        lay = getattr(m, "_layout", None)
+        if lay is not None:
+            return lay
+        n = len(m.spec.parameters)
+        combos = m.ident.combinations
+        W = np.zeros((len(combos), n))
+        for i, c in enumerate(combos):
+            W[i] = c.weights
+        rows = [(p.name, p.quantity, m.elements[j], p.unit, bool(m.ident.identifiable[j]), float(m.reference[j]))
+                for j, p in enumerate(m.spec.parameters)]
+        rows += [(c.name, c.quantity, tuple(dict.fromkeys(e for j in c.members for e in m.elements[j])),
+                  m.spec.parameters[c.members[0]].unit, bool(c.identifiable), float(c.weights @ m.reference))
+                 for c in combos]
+        m._layout = (W, rows)
+        return m._layout
+
     def estimates(self) -> list[ParameterEstimate]:
-        """Every parameter, then every identifiable combination, of every bogie and module."""
+        """Every parameter, then every identifiable combination, of every bogie and module.
+
+        Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
+        solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
+        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5 (the same expressions,
+        in the same order, as the one-estimate-at-a-time form this replaces)."""
         out = []
         sols = self._solutions()
+        PE = ParameterEstimate
+        get = self.baseline.get
         for m in self.modules:
             theta, cov_n, P_n = sols[m.key]
+            W, rows = self._estimate_layout(m)
             S = np.diag(m.scale)
             cov = S @ cov_n @ S
             P = S @ P_n @ S
             P0 = S @ np.diag(m.rls.p0) @ S
-            std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+            vals = theta.tolist()
+            stds = np.sqrt(np.maximum(np.diag(cov), 0.0)).tolist()
+            d0 = np.diag(P0)
+            ress = np.where(d0 > 0, np.sqrt(np.maximum(np.diag(P), 0.0) / np.where(d0 > 0, d0, 1.0)), 1.0).tolist()
+            for w in W:
+                vals.append(float(w @ theta))
+                stds.append(float(np.sqrt(max(w @ cov @ w, 0.0))))
+                num, den = float(w @ P @ w), float(w @ P0 @ w)
+                ress.append(float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0)
             used = m.rls.n_updates >= self.min_used_ticks
-            for j, p in enumerate(m.spec.parameters):
-                e = np.zeros(len(theta))
-                e[j] = 1.0
-                ident = bool(m.ident.identifiable[j])
-                settled = used and ident and resolution(P, P0, e) < 0.5
-                ref = self.baseline.get(f"{m.key}.{p.name}", float(m.reference[j]))
-                out.append(ParameterEstimate(m.bogie, m.spec.name, p.name, p.quantity, m.elements[j], float(theta[j]),
-                                             float(std[j]), ref, p.unit, ident, bool(settled),
-                                             self.sample_index, bool(m.frozen)))
-            for c in m.ident.combinations:
-                w = c.weights
-                els = tuple(dict.fromkeys(e for j in c.members for e in m.elements[j]))
-                settled = used and c.identifiable and resolution(P, P0, w) < 0.5
-                ref = self.baseline.get(f"{m.key}.{c.name}", float(w @ m.reference))
-                out.append(ParameterEstimate(m.bogie, m.spec.name, c.name, c.quantity, els, float(w @ theta),
-                                             float(np.sqrt(max(w @ cov @ w, 0.0))), ref,
-                                             m.spec.parameters[c.members[0]].unit, c.identifiable, bool(settled),
-                                             self.sample_index, bool(m.frozen)))
+            frozen = bool(m.frozen)
+            key = m.key
+            for (name, quantity, els, unit, ident, ref), v, sd, r in zip(rows, vals, stds, ress):
+                out.append(PE(m.bogie, m.spec.name, name, quantity, els, v, sd, get(f"{key}.{name}", ref), unit, ident,
+                              bool(used and ident and r < 0.5), self.sample_index, frozen))
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:
@@ -512,6 +689,8 @@ class MonitoringCore:
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
         """Flat ``{key: numpy array}`` of all filter and estimator state (``np.savez``-able)."""
+        if self.fused:
+            self._fused_to_attrs()
         nested = {
             "meta": {"version": STATE_VERSION, "config_hash": self.config.config_hash, "source": self.source,
                      "since_reset": self._since_reset, "started": int(self._started),
@@ -552,6 +731,8 @@ class MonitoringCore:
         self.sample_index = int(meta["sample_index"])
         self.n_ticks = int(meta["n_ticks"])
         self._last[...] = np.asarray(meta["last"], float)
+        if self.fused:
+            self._attrs_to_fused()
 
 
 def _flatten(d: dict, prefix: str = "") -> dict[str, np.ndarray]:

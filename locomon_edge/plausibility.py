@@ -2,30 +2,317 @@
 
 A CAN frame's CRC only proves the frame was not corrupted on the wire; a faulty concentrator or a
 device injecting frames on the bogie bus sends frames with a valid CRC and counter. Physics
-bounds what a frame can say: the accelerometers sit behind a 250 Hz anti-alias filter, so from
-one 1 ms tick to the next a channel moves by a few times its typical tick-to-tick change, and a
-real shock (rail joint, impact) moves the channels near it, not every channel of the bogie at
-once, and no running vehicle saturates most of a bogie's sensors in the same tick. A frame in which
-at least ``min_fraction`` of a bogie's fitted channels jump by more than ``jump_factor`` x their
+bounds what a frame can say. Three checks, each a *reason* counted separately:
+
+``jump``: the accelerometers sit behind a 250 Hz anti-alias filter, so from one 1 ms tick to the
+next a channel moves by a few times its typical tick-to-tick change, and a real shock (rail joint,
+impact) moves the channels near it, not every channel of the bogie at once. A frame in which at
+least ``min_fraction`` of a bogie's fitted channels jump by more than ``jump_factor`` x their
 running typical change (an EWMA of the mean |Δ| of accepted ticks, time constant ``tau_s``; in the
-first ``warmup_s``: by a tenth of their range), or read at least 99 % of their range, is implausible: its values become NaN and its tick invalid, exactly like a
-lost frame (held, gated out of the RLS), and it is counted per bogie.
+first ``warmup_s``: by a tenth of their range) is implausible.
 
-    guard = FramePlausibility(vehicle, sample_rate_hz)
+``saturated``: no running vehicle saturates most of a bogie's sensors in the same tick: at least
+``min_fraction`` of its fitted channels at >= 99 % of their range.
+
+``kinematic_residual``: where a body carries more channels than its rigid-body DOFs need (the
+carbody of the ``recommended`` layout: 6 vertical channels, 3 vertical DOFs), the channels must
+agree with one rigid motion. The least-squares fit of :mod:`locomon_edge.kinematics` leaves the
+residual r = (I - H H^+) s; for one channel c wrong by e, r_c = R_cc e (R = I - H H^+), and the
+test statistic z_c = |r_c - mu_c| / sqrt(R_cc) (the *normalised residual*, whose noise is the
+channel noise) is largest at the wrong channel (the classic largest-normalised-residual test). A
+tick whose largest z_c exceeds ``kinematic_residual_m_s2`` marks the frame of the bus carrying
+channel c implausible. mu_c tracks slow offsets (sensor bias, gain error times gravity) by an
+EWMA of time constant ``kinematic_residual_tau_s`` whose innovation is clipped at the threshold
+(so a lone absurd frame cannot drag it; a lasting offset of k thresholds is learned in ~k tau).
+Only with a :class:`~locomon_edge.kinematics.Kinematics` (the core passes its own) and a threshold > 0.
+
+A flagged frame's values become NaN and its tick invalid, exactly like a lost frame (held, gated
+out of the RLS).
+
+    guard = FramePlausibility(vehicle, sample_rate_hz, settings, kinematics)
     block = guard.check(block)     # a TickBlock with implausible frames blanked
-    guard.health()                 # {"A": {"implausible_frames": n}, ...}
+    guard.counts                   # {"jump": n, "saturated": n, "kinematic_residual": n} frames, all bogies
+    guard.health()                 # {"A": {"implausible_frames": n, "jump": n, ...}, ...}
 
-Pure numpy. The first ``warmup_ticks`` after construction or :meth:`reset` only learn the scale.
+The per-block work is one numba kernel, :func:`plausibility_block`, with the plain numpy twin
+:func:`plausibility_block_py`. The first ``warmup_ticks`` after construction or :meth:`reset`
+only learn the scale (jumps of a tenth of the range still count).
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
+from numba import njit
+
+REASONS = ("jump", "saturated", "kinematic_residual")
+_JUMP, _SAT, _RESID = 1, 2, 4  # flag bits
+
+# float parameters of the kernel
+P_JUMP, P_MINFRAC, P_TAU, P_FLOOR, P_WARMFRAC, P_RTHR, P_RALPHA = range(7)
+P_LEN = 8
+
+
+@dataclass(frozen=True)
+class PlausibilitySettings:
+    """``plausibility:`` section of the config (units in the names)."""
+
+    jump_factor: float = 12.0
+    min_fraction: float = 0.5
+    tau_s: float = 1.0
+    floor_m_s2: float = 1e-3
+    warmup_s: float = 0.2
+    kinematic_residual_m_s2: float = 1.0  # 0 switches the kinematic residual check off
+    kinematic_residual_tau_s: float = 1.0
+
+
+def parse_plausibility(sec) -> PlausibilitySettings:
+    """Validate the ``plausibility`` section (a :class:`locomon_edge._validate.Section`)."""
+    d = PlausibilitySettings()
+    jump = sec.float("jump_factor", d.jump_factor, min=1.0)
+    frac = sec.float("min_fraction", d.min_fraction, positive=True, max=1.0)
+    tau = sec.float("tau_s", d.tau_s, positive=True)
+    floor = sec.float("floor_m_s2", d.floor_m_s2, positive=True)
+    warm = sec.float("warmup_s", d.warmup_s, min=0.0)
+    thr = sec.float("kinematic_residual_m_s2", d.kinematic_residual_m_s2, min=0.0)
+    rtau = sec.float("kinematic_residual_tau_s", d.kinematic_residual_tau_s, positive=True)
+    sec.reject_unknown()
+    return PlausibilitySettings(jump, frac, tau, floor, warm, thr, rtau)
+
+
+@njit(cache=True)
+def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, par, fit_ptr, fit_cols, frame_ptr,
+                       frame_cols, r_ptr, r_col, r_dat, r_sd, r_bogie, r_mean, counts, out_v, out_valid, flag, work):
+    """Check a block (see module docstring), all state in place; returns the frames flagged.
+
+    v (n, n_ch) raw values (NaN = lost), valid (n, n_bus); last (n_ch,) previous tick (NaN after
+    a reset), scale (n_ch,) typical |Δ| (NaN = not learned), seen ticks so far, rng (n_ch,)
+    sensor ranges; par (P_LEN,) see P_*; fit_cols[fit_ptr[b]:fit_ptr[b+1]] bogie b's fitted
+    columns, frame_cols likewise all its columns; residual rows i: (I - H H^+) as CSR
+    (r_ptr, r_col, r_dat) over the full columns, r_sd = sqrt(R_cc), r_bogie the bus of the row's
+    channel, r_mean its tracked offset; counts (1 + n_reasons, n_bus) int64 (frames, then per
+    reason); out_v, out_valid receive the blanked block; flag (n, n_bus) int64 and work
+    (2 n_ch + 1) scratch."""
+    n, n_ch = v.shape
+    n_bus = valid.shape[1]
+    if reset:
+        for c in range(n_ch):
+            last[c] = np.nan
+    learning = seen < warmup_ticks
+    lim = work[:n_ch]
+    ssum = work[n_ch:2 * n_ch]
+    for c in range(n_ch):
+        if learning:
+            lim[c] = par[P_WARMFRAC] * rng[c]
+        else:
+            s = scale[c]
+            lim[c] = par[P_JUMP] * (s if (s != s or s > par[P_FLOOR]) else par[P_FLOOR])  # NaN stays NaN
+        ssum[c] = 0.0
+    cnt = np.zeros(n_ch, np.int64)
+    minfrac = par[P_MINFRAC]
+    thr = par[P_RTHR]
+    ralpha = par[P_RALPHA]
+    n_res = r_ptr.shape[0] - 1
+    for t in range(n):
+        any_flag = False
+        for b in range(n_bus):
+            nk = 0
+            nbig = 0
+            nv = 0
+            nat = 0
+            for j in range(fit_ptr[b], fit_ptr[b + 1]):
+                c = fit_cols[j]
+                x = v[t, c]
+                prev = last[c] if t == 0 else v[t - 1, c]
+                d = abs(x - prev)
+                if math.isfinite(d) and math.isfinite(lim[c]):
+                    nk += 1
+                    if d > lim[c]:
+                        nbig += 1
+                if math.isfinite(x):
+                    nv += 1
+                if abs(x) >= 0.99 * rng[c]:  # False for NaN, True for inf (numpy's comparison)
+                    nat += 1
+            fl = 0
+            if nk >= 2 and nbig >= minfrac * max(nk, 1):
+                fl |= 1
+            if nv >= 2 and nat >= minfrac * max(nv, 1):
+                fl |= 2
+            flag[t, b] = fl
+            if fl:
+                any_flag = True
+        if thr > 0.0 and n_res > 0:
+            best = -1
+            bestz = 0.0
+            for i in range(n_res):
+                r = 0.0
+                for j in range(r_ptr[i], r_ptr[i + 1]):
+                    r += r_dat[j] * v[t, r_col[j]]
+                if not math.isfinite(r):
+                    continue
+                mu = r_mean[i]
+                if not math.isfinite(mu):
+                    r_mean[i] = r
+                    continue
+                inc = r - mu
+                z = abs(inc) / r_sd[i]
+                if z > bestz:
+                    bestz = z
+                    best = i
+                bound = thr * r_sd[i]
+                if inc > bound:
+                    inc = bound
+                elif inc < -bound:
+                    inc = -bound
+                r_mean[i] = mu + ralpha * inc
+            if best >= 0 and bestz > thr:
+                flag[t, r_bogie[best]] |= 4
+                any_flag = True
+        if not any_flag:  # learn the typical change from ticks accepted for every bogie
+            for c in range(n_ch):
+                prev = last[c] if t == 0 else v[t - 1, c]
+                d = abs(v[t, c] - prev)
+                if math.isfinite(d):
+                    ssum[c] += d
+                    cnt[c] += 1
+    tau = par[P_TAU]
+    for c in range(n_ch):
+        if cnt[c] > 0:
+            mean = ssum[c] / cnt[c]
+            if not math.isfinite(scale[c]):
+                scale[c] = mean
+            else:
+                a = min(1.0, cnt[c] / tau)
+                scale[c] = (1.0 - a) * scale[c] + a * mean
+    total = 0
+    for t in range(n):
+        for c in range(n_ch):
+            out_v[t, c] = v[t, c]
+        for b in range(n_bus):
+            out_valid[t, b] = valid[t, b]
+    for t in range(n):
+        for b in range(n_bus):
+            fl = flag[t, b]
+            if fl == 0:
+                continue
+            total += 1
+            counts[0, b] += 1
+            for k in range(counts.shape[0] - 1):
+                if fl & (1 << k):
+                    counts[1 + k, b] += 1
+            for j in range(frame_ptr[b], frame_ptr[b + 1]):
+                out_v[t, frame_cols[j]] = np.nan
+            out_valid[t, b] = False
+    for c in range(n_ch):  # the last finite value of each channel (NaN entries keep the previous one)
+        x = out_v[n - 1, c]
+        if math.isfinite(x):
+            last[c] = x
+    return total
+
+
+def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng, par, fit_ptr, fit_cols, frame_ptr,
+                          frame_cols, r_ptr, r_col, r_dat, r_sd, r_bogie, r_mean, counts, out_v, out_valid):
+    """numpy twin of :func:`plausibility_block` (vectorised over ticks where the kernel loops;
+    the residual offset is sequential by nature)."""
+    n, n_ch = v.shape
+    n_bus = valid.shape[1]
+    if reset:
+        last[:] = np.nan
+    d = np.abs(np.diff(np.vstack([last[None, :], v]), axis=0))
+    if seen >= warmup_ticks:
+        lim = par[P_JUMP] * np.maximum(scale, par[P_FLOOR])
+    else:
+        lim = par[P_WARMFRAC] * rng
+    with np.errstate(invalid="ignore"):
+        at_range = np.abs(v) >= 0.99 * rng[None, :]
+    flag = np.zeros((n, n_bus), np.int64)
+    for b in range(n_bus):
+        cols = fit_cols[fit_ptr[b]:fit_ptr[b + 1]]
+        if cols.size == 0:
+            continue
+        db = d[:, cols]
+        known = np.isfinite(db) & np.isfinite(lim[cols])[None, :]
+        big = (db > lim[cols][None, :]) & known
+        nk = known.sum(axis=1)
+        nv = np.isfinite(v[:, cols]).sum(axis=1)
+        flag[:, b] |= np.where((nk >= 2) & (big.sum(axis=1) >= par[P_MINFRAC] * np.maximum(nk, 1)), _JUMP, 0)
+        flag[:, b] |= np.where((nv >= 2) & (at_range[:, cols].sum(axis=1) >= par[P_MINFRAC] * np.maximum(nv, 1)), _SAT, 0)
+    thr = par[P_RTHR]
+    n_res = len(r_ptr) - 1
+    if thr > 0 and n_res > 0:
+        res = np.empty((n, n_res))
+        for i in range(n_res):
+            sl = slice(r_ptr[i], r_ptr[i + 1])
+            res[:, i] = v[:, r_col[sl]] @ r_dat[sl]  # NaN where a channel is lost
+        for t in range(n):
+            z = np.full(n_res, -1.0)
+            for i in range(n_res):
+                r = res[t, i]
+                if not np.isfinite(r):
+                    continue
+                if not np.isfinite(r_mean[i]):
+                    r_mean[i] = r
+                    continue
+                inc = r - r_mean[i]
+                z[i] = abs(inc) / r_sd[i]
+                r_mean[i] += par[P_RALPHA] * float(np.clip(inc, -thr * r_sd[i], thr * r_sd[i]))
+            i = int(np.argmax(z))
+            if z[i] > thr:
+                flag[t, r_bogie[i]] |= _RESID
+    good = ~(flag != 0).any(axis=1)
+    if good.any():
+        with np.errstate(invalid="ignore"):
+            dd = np.where(good[:, None] & np.isfinite(d), d, np.nan)
+            cnt = np.isfinite(dd).sum(axis=0)
+            mean = np.where(cnt > 0, np.nansum(dd, axis=0) / np.maximum(cnt, 1), np.nan)
+        a = np.minimum(1.0, cnt / par[P_TAU])
+        upd = cnt > 0
+        fresh = upd & ~np.isfinite(scale)
+        scale[fresh] = mean[fresh]
+        old = upd & ~fresh
+        scale[old] = (1 - a[old]) * scale[old] + a[old] * mean[old]
+    out_v[...] = v
+    out_valid[...] = valid
+    for b in range(n_bus):
+        rows = np.flatnonzero(flag[:, b])
+        counts[0, b] += rows.size
+        for k in range(counts.shape[0] - 1):
+            counts[1 + k, b] += int(np.count_nonzero(flag[:, b] & (1 << k)))
+        if rows.size:
+            out_v[np.ix_(rows, frame_cols[frame_ptr[b]:frame_ptr[b + 1]])] = np.nan
+            out_valid[rows, b] = False
+    ok = np.isfinite(out_v[-1])
+    last[ok] = out_v[-1][ok]
+    return int(np.count_nonzero(flag))
+
+
+def residual_rows(kinematics, rtol: float = 1e-9):
+    """(rows, R) of the rigid-fit residual projector R = I - H H^+ over the kinematics' fitted
+    channels: ``rows`` the channel columns (full index) with R_cc > rtol (redundant channels),
+    R (len(rows), n_channels_all) their rows over the full columns (|entries| < 1e-12 dropped)."""
+    H = kinematics.H
+    used = kinematics.used
+    if H.size == 0:
+        return np.zeros(0, np.int64), np.zeros((0, kinematics.n_channels_all))
+    P = np.eye(H.shape[0]) - H @ kinematics.Hp
+    keep = np.nonzero(np.diag(P) > rtol)[0]
+    R = np.zeros((keep.size, kinematics.n_channels_all))
+    R[:, used] = P[keep]
+    R[np.abs(R) < 1e-12] = 0.0
+    return used[keep].astype(np.int64), R
 
 
 class FramePlausibility:
-    def __init__(self, vehicle, sample_rate_hz: float = 1000.0, jump_factor: float = 12.0,
-                 min_fraction: float = 0.5, tau_s: float = 1.0, floor_m_s2: float = 1e-3, warmup_s: float = 0.2):
+    def __init__(self, vehicle, sample_rate_hz: float = 1000.0, settings: PlausibilitySettings | None = None,
+                 kinematics=None, **overrides):
+        """``settings`` (default :class:`PlausibilitySettings`; keyword ``overrides`` replace
+        single fields, e.g. ``jump_factor=8``); ``kinematics``: enables the kinematic residual."""
+        s = settings or PlausibilitySettings()
+        if overrides:
+            s = PlausibilitySettings(**{**s.__dict__, **overrides})
+        self.settings = s
         self.bogies = tuple(b.name for b in vehicle.bogies)
         chans = vehicle.channels_all
         self.cols = []  # fitted columns of each bogie's frame
@@ -42,91 +329,106 @@ class FramePlausibility:
             raise ValueError(f"frame channels ({col}) do not cover the vehicle's channels ({len(chans)})")
         self.n_channels = col
         self.rate = float(sample_rate_hz)
-        self.jump_factor = float(jump_factor)
-        self.min_fraction = float(min_fraction)
-        self.tau_ticks = max(1.0, tau_s * self.rate)
-        self.floor = float(floor_m_s2)
-        self.warmup_ticks = int(round(warmup_s * self.rate))
+        self.jump_factor = float(s.jump_factor)
+        self.min_fraction = float(s.min_fraction)
+        self.tau_ticks = max(1.0, s.tau_s * self.rate)
+        self.floor = float(s.floor_m_s2)
+        self.warmup_ticks = int(round(s.warmup_s * self.rate))
         self.warmup_fraction = 0.1
         self.range = np.array([c.range_m_s2 for c in chans], np.float64)
+        self._fit_ptr = np.cumsum([0] + [len(c) for c in self.cols]).astype(np.int64)
+        self._fit_cols = np.concatenate(self.cols).astype(np.int64) if self.cols else np.zeros(0, np.int64)
+        self._frame_ptr = np.cumsum([0] + [len(c) for c in self.frame_cols]).astype(np.int64)
+        self._frame_cols = np.concatenate(self.frame_cols).astype(np.int64) if self.frame_cols else np.zeros(0, np.int64)
+        # kinematic residual rows
+        rows, R = (residual_rows(kinematics) if kinematics is not None and s.kinematic_residual_m_s2 > 0
+                   else (np.zeros(0, np.int64), np.zeros((0, col))))
+        self.residual_channels = tuple(chans[c].name for c in rows)
+        nz = [np.nonzero(r)[0] for r in R]
+        self._r_ptr = np.cumsum([0] + [len(z) for z in nz]).astype(np.int64)
+        self._r_col = np.concatenate(nz).astype(np.int64) if nz else np.zeros(0, np.int64)
+        self._r_dat = np.concatenate([R[i, z] for i, z in enumerate(nz)]) if nz else np.zeros(0)
+        self._r_sd = np.sqrt(np.array([R[i, c] for i, c in enumerate(rows)], np.float64))
+        self._r_bogie = np.array([self.bogies.index(chans[c].bogie) for c in rows], np.int64)
+        self.r_mean = np.full(rows.size, np.nan)
+        self._par = np.zeros(P_LEN)
+        self._par[P_JUMP] = self.jump_factor
+        self._par[P_MINFRAC] = self.min_fraction
+        self._par[P_TAU] = self.tau_ticks
+        self._par[P_FLOOR] = self.floor
+        self._par[P_WARMFRAC] = self.warmup_fraction
+        self._par[P_RTHR] = s.kinematic_residual_m_s2 if rows.size else 0.0
+        self._par[P_RALPHA] = 1.0 / max(1.0, s.kinematic_residual_tau_s * self.rate)
+        self._counts = np.zeros((1 + len(REASONS), len(self.bogies)), np.int64)
+        self._work = np.zeros(2 * col + 1)
+        self._bufs = (np.zeros((0, col)), np.zeros((0, len(self.bogies)), bool), np.zeros((0, len(self.bogies)), np.int64))
         self.reset()
-        self.counts = np.zeros(len(self.bogies), np.int64)
 
     def reset(self) -> None:
         self.last = np.full(self.n_channels, np.nan)
         self.scale = np.full(self.n_channels, np.nan)
+        self.r_mean[:] = np.nan
         self.seen = 0
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Implausible frames by reason, summed over the bogies (a frame failing two checks counts
+        under both; :meth:`health` has each bogie's frames)."""
+        return {r: int(self._counts[1 + k].sum()) for k, r in enumerate(REASONS)}
+
+    @property
+    def counts_by_bogie(self) -> dict[str, dict[str, int]]:
+        return {b: {r: int(self._counts[1 + k, i]) for k, r in enumerate(REASONS)} for i, b in enumerate(self.bogies)}
+
+    def _buffers(self, n: int):
+        if self._bufs[0].shape[0] < n:
+            m = max(n, 2 * self._bufs[0].shape[0])
+            self._bufs = (np.empty((m, self.n_channels)), np.empty((m, len(self.bogies)), bool),
+                          np.empty((m, len(self.bogies)), np.int64))
+        return self._bufs[0][:n], self._bufs[1][:n], self._bufs[2][:n]
+
+    def check_arrays(self, values: np.ndarray, valid: np.ndarray, reset: bool = False):
+        """(values, valid) with implausible frames blanked: views of internal buffers, valid until
+        the next call; ``values`` (n, n_channels) float64 and ``valid`` (n, n_bus) bool C-contiguous."""
+        n = values.shape[0]
+        out_v, out_valid, flag = self._buffers(n)
+        plausibility_block(values, valid, bool(reset), self.last, self.scale, self.seen, self.warmup_ticks, self.range,
+                           self._par, self._fit_ptr, self._fit_cols, self._frame_ptr, self._frame_cols, self._r_ptr,
+                           self._r_col, self._r_dat, self._r_sd, self._r_bogie, self.r_mean, self._counts, out_v,
+                           out_valid, flag, self._work)
+        self.seen += n
+        return out_v, out_valid
 
     def check(self, block):
         """``block`` with the implausible frames' values NaN and valid False (a new TickBlock if
         anything was flagged, else the same object)."""
-        v = np.asarray(block.values, np.float64)
+        v = np.ascontiguousarray(block.values, np.float64)
         n = v.shape[0]
         if n == 0:
             return block
-        if getattr(block, "reset", False):
-            self.last[:] = np.nan  # no continuity across a gap
-        d = np.abs(np.diff(np.vstack([self.last[None, :], v]), axis=0))  # (n, C), NaN where unknown
-        flagged = np.zeros((n, len(self.bogies)), bool)
-        if self.seen >= self.warmup_ticks:
-            lim = self.jump_factor * np.maximum(self.scale, self.floor)
-        else:  # still learning: only jumps of a tenth of the sensor's range
-            lim = self.warmup_fraction * self.range
-        with np.errstate(invalid="ignore"):
-            at_range = np.abs(v) >= 0.99 * self.range[None, :]
-        for b, cols in enumerate(self.cols):
-            if cols.size == 0:
-                continue
-            db = d[:, cols]
-            known = np.isfinite(db) & np.isfinite(lim[cols])[None, :]
-            big = (db > lim[cols][None, :]) & known
-            nk = known.sum(axis=1)
-            need = self.min_fraction * np.maximum(nk, 1)
-            nv = np.isfinite(v[:, cols]).sum(axis=1)
-            flagged[:, b] = ((nk >= 2) & (big.sum(axis=1) >= need)) | (
-                (nv >= 2) & (at_range[:, cols].sum(axis=1) >= self.min_fraction * np.maximum(nv, 1)))
-        # learn the typical change from the ticks accepted for every bogie
-        good = ~flagged.any(axis=1)
-        if good.any():
-            with np.errstate(invalid="ignore"):
-                dd = np.where(good[:, None] & np.isfinite(d), d, np.nan)
-                cnt = np.isfinite(dd).sum(axis=0)
-                mean = np.where(cnt > 0, np.nansum(dd, axis=0) / np.maximum(cnt, 1), np.nan)
-            a = np.minimum(1.0, cnt / self.tau_ticks)
-            upd = cnt > 0
-            fresh = upd & ~np.isfinite(self.scale)
-            self.scale[fresh] = mean[fresh]
-            old = upd & ~fresh
-            self.scale[old] = (1 - a[old]) * self.scale[old] + a[old] * mean[old]
-        self.seen += n
-        if not flagged.any():
-            self._remember(v)
+        before = int(self._counts[0].sum())
+        values, valid = self.check_arrays(v, np.ascontiguousarray(block.valid, np.bool_), getattr(block, "reset", False))
+        if int(self._counts[0].sum()) == before:
             return block
-        self.counts += flagged.sum(axis=0)
-        values = v.copy()
-        valid = np.array(block.valid, bool, copy=True)
-        for b, cols in enumerate(self.cols):
-            rows = np.flatnonzero(flagged[:, b])
-            if rows.size:
-                values[np.ix_(rows, self.frame_cols[b])] = np.nan
-                valid[rows, b] = False
-        self._remember(values)
-        return type(block)(block.sample_index, values, valid, block.status, block.reset)
-
-    def _remember(self, values: np.ndarray) -> None:
-        """The last finite value of each channel (NaN entries keep the previous one)."""
-        last = values[-1]
-        ok = np.isfinite(last)
-        self.last[ok] = last[ok]
+        return type(block)(block.sample_index, values.copy(), valid.copy(), block.status, block.reset)
 
     def health(self) -> dict:
-        return {b: {"implausible_frames": int(self.counts[i])} for i, b in enumerate(self.bogies)}
+        """Per bogie: implausible frames and the frames per reason."""
+        return {b: {"implausible_frames": int(self._counts[0, i]),
+                    **{r: int(self._counts[1 + k, i]) for k, r in enumerate(REASONS)}}
+                for i, b in enumerate(self.bogies)}
 
     def state_dict(self) -> dict:
-        return {"last": self.last.copy(), "scale": self.scale.copy(), "seen": self.seen, "counts": self.counts.copy()}
+        return {"last": self.last.copy(), "scale": self.scale.copy(), "seen": self.seen,
+                "counts": self._counts[0].copy(), "reason_counts": self._counts[1:].copy(),
+                "residual_mean": self.r_mean.copy()}
 
     def load_state_dict(self, d: dict) -> None:
         self.last[:] = np.asarray(d["last"], float)
         self.scale[:] = np.asarray(d["scale"], float)
         self.seen = int(d["seen"])
-        self.counts[:] = np.asarray(d["counts"], np.int64)
+        self._counts[0] = np.asarray(d["counts"], np.int64)
+        # checkpoints from before the per-reason counts and the residual check: zeros / relearn
+        self._counts[1:] = np.asarray(d["reason_counts"], np.int64) if "reason_counts" in d else 0
+        rm = np.asarray(d.get("residual_mean", np.full(self.r_mean.size, np.nan)), float).reshape(-1)
+        self.r_mean[:] = rm if rm.size == self.r_mean.size else np.nan

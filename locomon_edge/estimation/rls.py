@@ -84,6 +84,7 @@ __all__ = [
     "rls_update_block",
     "rls_update_block_py",
     "rls_update_packed",
+    "rls_update_slice",
     "packed_layout",
     "rls_finish",
     "rls_solve",
@@ -692,6 +693,25 @@ def rls_update_packed(X, Y, w, cw, buf, mode):
     return _update_impl(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode)
 
 
+@njit(cache=True)
+def rls_update_slice(X, Y, w, cw, flat, offset, mode):
+    """:func:`rls_update_packed` for the estimator whose packed state starts at ``flat[offset]``
+    (n = X.shape[1]): lets one jitted caller update several estimators kept in one array.
+    No shape checks (the caller sizes everything); returns the ticks used (-1: a bad weight)."""
+    n = X.shape[1]
+    o_stats = offset + CFG_LEN
+    o_vecs = o_stats + STATS_LEN
+    o_mats = o_vecs + VEC_ROWS * n
+    o_tbuf = o_mats + MAT_ROWS * n * n
+    npad = ((n + 3) // 4) * 4
+    cfg = flat[offset:o_stats]
+    stats = flat[o_stats:o_vecs]
+    vecs = flat[o_vecs:o_mats].reshape((VEC_ROWS, n))
+    mats = flat[o_mats:o_tbuf].reshape((MAT_ROWS, n, n))
+    tbuf = flat[o_tbuf:o_tbuf + (npad + TBUF_ROWS_EXTRA) * CHUNK].reshape((npad + TBUF_ROWS_EXTRA, CHUNK))
+    return _update_impl(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode)
+
+
 # --------------------------------------------------------------------------------------
 
 
@@ -709,7 +729,9 @@ class RecursiveLeastSquares:
     with keyword options ``regularised_forgetting=True``, ``batch_ticks=1000`` (uncertainty
     batch, > residual correlation time), ``omega_memory_batches=50``, ``min_pivot=1e-12``,
     ``bias_compensation=False``, ``noise_cov=None`` (Sigma_xx, n x n), ``noise_cross=None``
-    (sigma_xy, n), ``bc_min_pivot_ratio=0.1``.
+    (sigma_xy, n), ``bc_min_pivot_ratio=0.1``, ``buffer=None`` (a float64 array of length
+    ``packed_layout(n)[-1]`` to hold the packed state, e.g. a slice of one array for many
+    estimators updated by one fused kernel through :func:`rls_update_slice`).
 
     p0 may be a scalar or one value per parameter (units of theta^2 per unit residual^2).
     ``update(X, Y, weight=None)``: X (n_ticks, n), Y (n_ticks,), weight (n_ticks,) >= 0
@@ -732,6 +754,7 @@ class RecursiveLeastSquares:
         noise_cov=None,
         noise_cross=None,
         bc_min_pivot_ratio: float = 0.1,
+        buffer: np.ndarray | None = None,
     ):
         n = int(n_params)
         if n < 1:
@@ -760,7 +783,15 @@ class RecursiveLeastSquares:
         self.p0 = p0v
         # packed state: one buffer (one kernel argument); the attributes below are views into it
         _, o_stats, o_vecs, o_mats, o_tbuf, total = packed_layout(n)
-        self._buf = np.zeros(total)
+        if buffer is None:
+            self._buf = np.zeros(total)
+        else:  # a slice of a caller's array (the core packs all modules' states into one for its fused kernel)
+            if not (isinstance(buffer, np.ndarray) and buffer.dtype == np.float64 and buffer.ndim == 1
+                    and buffer.shape[0] == total and buffer.flags.c_contiguous and buffer.flags.writeable):
+                raise ValueError(f"buffer must be a writeable C-contiguous float64 array of length {total} "
+                                 f"(packed_layout({n})[-1])")
+            buffer[...] = 0.0
+            self._buf = buffer
         self._cfgv = self._buf[:CFG_LEN]
         self.stats = self._buf[o_stats:o_vecs]
         self._vecs = self._buf[o_vecs:o_mats].reshape(VEC_ROWS, n)

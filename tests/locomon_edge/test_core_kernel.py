@@ -1,0 +1,101 @@
+"""The fused core kernel against its twin, the staged pipeline (``MonitoringCore(fused=False)``):
+same filter, estimator, known-term and gating state on clean data, lost channels, invalid ticks,
+absurd frames, restarts and any block split; checkpoints interchangeable between the two."""
+
+import numpy as np
+import pytest
+
+from locomon_edge.config import load_config
+from locomon_edge.core import MonitoringCore
+from locomon_edge.ticks import TickBlock
+
+from .test_core import channels  # noqa: F401  (fixture: 8 s of rigid-body motion as channel values)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(None, {"sensors.layout": "recommended", "estimator.min_used_s": 1.0})
+
+
+def disturbed(channels):
+    """Clean channels with every case the gating must handle."""
+    vals = channels.copy()
+    n = vals.shape[0]
+    valid = np.ones((n, 2), bool)
+    valid[1500:1504, 0] = False  # a short bridged stretch on bus A (shorter than SHORT_GAP_S ... and longer)
+    valid[2600:2700, 1] = False  # a long one on bus B
+    vals[3100:3103, 5] = np.nan  # a lost channel
+    vals[4000, :] *= 40.0  # an absurd frame (blanked by the plausibility guard)
+    vals[4500:4510, :] = np.nan  # everything lost
+    return vals, valid
+
+
+def stream(vals, valid, sizes, reset_at=()):
+    n = vals.shape[0]
+    a, k = 0, 0
+    while a < n:
+        b = min(n, a + sizes[k % len(sizes)])
+        k += 1
+        yield TickBlock(np.arange(a, b), vals[a:b], valid[a:b], np.zeros((b - a, 2), np.uint8), a in reset_at)
+        a = b
+
+
+def state(core):
+    return {k: np.asarray(v) for k, v in core.state_dict().items()}
+
+
+def assert_states_close(sa, sb, rtol=1e-9):
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        a, b = sa[k], sb[k]
+        if a.dtype.kind == "f":
+            scale = np.maximum(np.maximum(np.abs(a), np.abs(b)), 1e-300)
+            close = (a == b) | (np.isnan(a) & np.isnan(b)) | (np.abs(a - b) <= rtol * np.maximum(scale, np.abs(a).max(initial=0)))
+            assert close.all(), (k, np.max(np.abs(a - b)))
+        else:
+            assert np.array_equal(a, b), k
+
+
+@pytest.mark.parametrize("sizes", [[250], [1, 7, 200, 33, 10]])
+def test_fused_kernel_equals_the_staged_pipeline(cfg, channels, sizes):
+    vals, valid = disturbed(channels)
+    cores = {}
+    for fused in (False, True):
+        core = MonitoringCore(cfg, fused=fused)
+        assert core.fused == fused
+        for blk in stream(vals, valid, sizes, reset_at=(6000,)):
+            core.step(blk)
+        cores[fused] = core
+    assert_states_close(state(cores[False]), state(cores[True]))
+    ea, eb = cores[False].estimates(), cores[True].estimates()
+    ident = [e.identifiable for e in ea]
+    a = np.array([e.estimate for e in ea])
+    b = np.array([e.estimate for e in eb])
+    assert np.allclose(a[ident], b[ident], rtol=1e-9, atol=1e-9 * np.abs(a).max())
+    assert [(e.settled, e.frozen) for e in ea] == [(e.settled, e.frozen) for e in eb]
+    # something happened: the estimators ran, were gated and the guard blanked the absurd frame
+    used = [m.rls.n_updates for m in cores[True].modules]
+    assert min(used) > 1000 and max(used) < vals.shape[0] - cores[True].settle_ticks
+    assert cores[True].plausibility.health()["A"]["implausible_frames"] >= 1
+
+
+def test_fused_checkpoint_continues_in_either_engine(cfg, channels):
+    vals, valid = disturbed(channels)
+    gen = list(stream(vals, valid, [250]))
+    full = MonitoringCore(cfg)
+    for blk in gen:
+        full.step(blk)
+    first = MonitoringCore(cfg, fused=True)
+    for blk in gen[:13]:
+        first.step(blk)
+    for fused in (True, False):
+        second = MonitoringCore(cfg, fused=fused)
+        second.load_state_dict(first.state_dict())
+        for blk in gen[13:]:
+            second.step(blk)
+        assert_states_close(state(second), state(full))
+
+
+def test_tracking_estimators_take_the_staged_path():
+    cfg = load_config(None, {"sensors.layout": "recommended", "estimator.tracking.enabled": True})
+    assert not MonitoringCore(cfg).fused
