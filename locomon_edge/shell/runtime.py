@@ -71,24 +71,32 @@ def _num(x):
 
 
 class RawRing:
-    """The last ``seconds`` of every channel (float32) by sample index, for alarm raw windows."""
+    """The last ``ticks`` samples of every channel by sample index, for alarm raw windows, kept as
+    the frames' int16 counts (lossless: a value is counts x scale; -32768 = not available): a
+    quarter of float64, and a window is handed to the outbox without float temporaries (four
+    windows captured at once used to lift the peak RSS by ~40 MiB)."""
 
-    def __init__(self, n_channels: int, ticks: int):
-        self.values = np.full((ticks, n_channels), np.nan, np.float32)
+    def __init__(self, n_channels: int, ticks: int, scale: np.ndarray | None = None):
+        self.counts = np.full((ticks, n_channels), -32768, np.int16)
         self.index = np.full(ticks, -1, np.int64)
+        self.scale = np.ones(n_channels) if scale is None else np.asarray(scale, np.float64)
         self.n = ticks
 
     def add(self, block: TickBlock) -> None:
         idx = block.sample_index[-self.n :]
         slots = idx % self.n
-        self.values[slots] = block.values[-self.n :]
+        v = block.values[-self.n :] / self.scale
+        ok = np.isfinite(v)
+        c = np.rint(np.where(ok, v, 0.0))
+        self.counts[slots] = np.where(ok, np.clip(c, -32767, 32767), -32768).astype(np.int16)
         self.index[slots] = idx
 
     def window(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sample_index, counts) of the samples of [first, last] still in the ring."""
         want = np.arange(first, last + 1)
         slots = want % self.n
         ok = self.index[slots] == want
-        return want[ok], self.values[slots[ok]]
+        return want[ok], self.counts[slots[ok]]
 
 
 class Daemon:
@@ -134,7 +142,7 @@ class Daemon:
         self.processing = Processing(cfg, core=core)
         self.n_channels = self.assembler.n_channels
         self._scale = np.concatenate([self.codec.layouts[b.name].scale for b in self.vehicle.bogies])
-        self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate))
+        self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate), self._scale)
         self._arrival = np.zeros(8192)  # monotonic time at which the head reached each sample index
         self._arrival_head = None
 
@@ -404,13 +412,14 @@ class Daemon:
     def _capture_raw(self, force: bool = False) -> None:
         head = self.processing.sample_index
         keep = []
+        windows: dict[tuple[int, int], tuple] = {}  # alarms raised together share one copy of their window
         for seq, first, last in self._pending_raw:
             if head < last and not force:
                 keep.append((seq, first, last))
                 continue
-            idx, vals = self.raw.window(first, last)
-            # back to the frames' int16 counts (lossless: the values are counts x scale); NaN -> -32768
-            counts = np.where(np.isfinite(vals), np.rint(vals / self._scale), -32768).astype(np.int16)
+            if (first, last) not in windows:
+                windows[(first, last)] = self.raw.window(first, last)  # int16 counts; -32768 = n/a
+            idx, counts = windows[(first, last)]
             meta = {"alarm_seq": seq, "first_sample": first, "last_sample": last, "rate_hz": self.rate,
                     "channels": [c.name for c in self.vehicle.channels_all], "format": "npz",
                     "arrays": {"sample_index": "int64 (n,)", "counts": "int16 (n, channels), -32768 = n/a",

@@ -1,0 +1,33 @@
+"""The alarm raw-window ring keeps the frames' int16 counts exactly (values are counts x scale)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from locomon_edge.shell.runtime import RawRing
+from locomon_edge.ticks import TickBlock
+
+
+def test_ring_returns_the_counts_of_the_window_still_held():
+    rng = np.random.default_rng(3)
+    n_ch, ticks = 5, 100
+    scale = np.array([0.0047885494552446055, 0.0011971373638111514, 0.001, 0.02, 0.0047885494552446055])
+    ring = RawRing(n_ch, ticks, scale)
+    counts = rng.integers(-32767, 32768, size=(250, n_ch)).astype(np.int16)
+    counts[7, 2] = counts[120, 0] = -32768  # not available
+    values = counts * scale
+    values[counts == -32768] = np.nan
+    for a in range(0, 250, 10):
+        sl = slice(a, a + 10)
+        ring.add(TickBlock(np.arange(a, a + 10, dtype=np.int64), values[sl], np.ones((10, 2), bool),
+                           np.zeros((10, 2), np.uint8), False))
+    idx, got = ring.window(140, 260)  # 150..249 still held, 140..149 overwritten, 250.. not yet
+    np.testing.assert_array_equal(idx, np.arange(150, 250))
+    assert got.dtype == np.int16
+    np.testing.assert_array_equal(got, counts[150:250])
+    idx, got = ring.window(118, 125)
+    assert idx.size == 0  # long gone
+    ring2 = RawRing(n_ch, 300, scale)
+    ring2.add(TickBlock(np.arange(250, dtype=np.int64), values, np.ones((250, 2), bool), np.zeros((250, 2), np.uint8), True))
+    idx, got = ring2.window(0, 249)
+    np.testing.assert_array_equal(got, counts)  # incl. the -32768 (NaN) entries
