@@ -179,3 +179,24 @@ def test_drift_history_survives_a_checkpoint(production_config):
     b.load_state_dict(json.loads(json.dumps(a.state_dict())))
     # restored: judged at once, as the original would be
     assert _states(b, [0.95], t0=10) == _states(a, [0.95], t0=10) == ["ok"]
+
+
+@pytest.mark.parametrize("ratio, rel_std, alarmed", [(0.05, 0.02, True), (0.28, 0.04, True), (0.45, 0.07, False),
+                                                     (0.65, 0.03, False), (1.5, 0.05, False)])
+def test_a_failed_motor_link_damper_is_alarmed_and_named_a_weak_low_reading_is_not(config, ratio, rel_std, alarmed):
+    from locomon_edge.diagnosis import Diagnoser
+
+    from ._streams import est
+
+    c_mz = 16.0e3
+    d = Diagnoser(config)
+    events = []
+    for i in range(10):
+        rec = est("Cmz2", "vertical", "motor_link_vertical_damping", ["B.motor_link.5"], ratio * c_mz,
+                  rel_std * c_mz, c_mz, unit="N s/m", bogie="B", sample_index=i * 1000)
+        events += d.update([rec], i * 1000, speed_mps=30.0)
+    raised = [e.alarm for e in events if e.event == "raised"]
+    if alarmed:
+        assert [(a.components, a.condition, a.kind) for a in raised] == [(("B.motor_link.5",), "failed", "suspension")]
+    else:
+        assert raised == [] and d.health()[0]["state"] in ("ok", "watch")
