@@ -12,8 +12,10 @@ Two runs besides the clean one, both seeded:
   health) and the estimates and alarm events must equal the clean run's exactly.
 - **implausible** (``implausible_kinds``): well-formed frames with a valid CRC whose content is
   wrong (counter jumps, duplicates, saturated and absurd values, "not available" codes,
-  concentrator-fault status). Reported: what the assembler counted, the largest estimate change
-  against the clean run, and which sensor or suspension alarms they caused.
+  concentrator-fault status). Reported: what the assembler counted, what the core's plausibility
+  check counted by reason (the health topic's ``implausible_frames``:
+  :func:`locomon_edge.shell.runtime.implausible_frames`), the largest estimate change against the
+  clean run, and which sensor or suspension alarms they caused.
 
 The junk is built as ``struct can(fd)_frame`` buffers (72 bytes FD, 16 bytes classic, mixed) and
 parsed by :func:`locomon_edge.shell.sources.parse_raw_frames`, the live reader's parser.
@@ -384,12 +386,21 @@ def fuzz(recording: Path, n_junk: int, seed: int, cfg=None, implausible_fraction
     bus_of_id = {fid: bus_number(b.bus) for fid, b in zip(frame_ids, cfg.vehicle.bogies)}
     n_ch = max(len(cfg.vehicle.frame_channels(b.name)) for b in cfg.vehicle.bogies)
 
+    from locomon_edge.shell.runtime import implausible_frames
+
     log(f"clean run: {len(valid)} valid frames from {recording}")
     clean = run_chain(cfg, valid)
+    imp0 = implausible_frames(clean.processing.core)
+
+    def implausible_since_clean(r) -> dict:
+        """The health topic's implausible_frames of run ``r`` minus the clean run's."""
+        imp = implausible_frames(r.processing.core)
+        return {"total": imp["total"] - imp0["total"],
+                "by_reason": {k: v - imp0["by_reason"].get(k, 0) for k, v in imp["by_reason"].items()}}
     log(f"  {clean.seconds:.1f} s, bad frames {sum(clean.health['bad_frames'].values())}")
 
     report = {"recording": str(recording), "valid_frames": len(valid), "seed": seed,
-              "clean": {"seconds": round(clean.seconds, 2), "health": clean.health,
+              "clean": {"seconds": round(clean.seconds, 2), "health": clean.health, "implausible_frames": imp0,
                         "sensor_faults": clean.sensor_faults, "alarms": clean.alarm_keys()}}
 
     # rejected junk
@@ -410,6 +421,7 @@ def fuzz(recording: Path, n_junk: int, seed: int, cfg=None, implausible_fraction
         "junk_frames": int(len(junk)), "per_kind": per_kind, "expected_by_reason": expect,
         "counted_by_reason": got,
         "all_counted": all(got.get(r, 0) == c for r, c in expect.items()) and sum(got.values()) == len(junk),
+        "implausible_frames": implausible_since_clean(res)["total"],  # rejected junk never reaches the core
         "classic_frames": int((~junk.is_fd).sum()), "fd_frames": int(junk.is_fd.sum()),
         "seconds": round(res.seconds, 2), "frames_per_s": round(len(stream) / res.seconds),
         **cmp,
@@ -428,8 +440,9 @@ def fuzz(recording: Path, n_junk: int, seed: int, cfg=None, implausible_fraction
                                         for b, v in h["bogies"].items())
         counted["bad_frames"] = sum(h["bad_frames"].values()) - sum(h0["bad_frames"].values())
         new_alarms = [a for a in r.alarm_keys() if a not in clean.alarm_keys()]
-        guard = getattr(r.processing.core, "plausibility", None)
-        counted["implausible_frames"] = sum(b["implausible_frames"] for b in guard.health().values()) if guard else 0
+        imp = implausible_since_clean(r)
+        counted["implausible_frames"] = imp["total"]
+        counted["implausible_by_reason"] = imp["by_reason"]
         a, b = clean.estimate_table(), r.estimate_table()
         strong = [k for k, e in a.items() if e.settled and e.identifiable and e.reference
                   and np.isfinite(e.std) and e.std < 0.005 * abs(e.reference)]

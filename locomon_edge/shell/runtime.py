@@ -70,6 +70,25 @@ def _num(x):
     return x if np.isfinite(x) else None
 
 
+def implausible_frames(core) -> dict:
+    """Health: the well-formed frames (valid framing, length, CRC, counter) that the core's
+    plausibility check blanked (:mod:`locomon_edge.plausibility`), next to the assembler's
+    ``bad_frames``: ``total`` (each frame once), ``by_reason`` (summed over the bogies; a frame
+    failing two checks counts under both) and ``by_bogie`` (the check's own per-bogie counts).
+    Zeros and empty dicts for a core without the check (``source="motions"``, a stand-in)."""
+    guard = getattr(core, "plausibility", None)
+    if guard is None:
+        return {"total": 0, "by_reason": {}, "by_bogie": {}}
+    per = {str(b): {str(k): int(v) for k, v in c.items()} for b, c in guard.health().items()}
+    by_reason: dict[str, int] = {}
+    for counts in per.values():
+        for k, v in counts.items():
+            if k != "implausible_frames":
+                by_reason[k] = by_reason.get(k, 0) + v
+    return {"total": sum(c.get("implausible_frames", 0) for c in per.values()), "by_reason": by_reason,
+            "by_bogie": per}
+
+
 class RawRing:
     """The last ``ticks`` samples of every channel by sample index, for alarm raw windows, kept as
     the frames' int16 counts (lossless: a value is counts x scale; -32768 = not available): a
@@ -476,6 +495,7 @@ class Daemon:
             },
             "loop_lag_ms": round(self._loop_lag * 1e3, 3),
             "assembler": self.assembler.health(),
+            "implausible_frames": implausible_frames(self.processing.core),
             "buses": [s.health() for s in self.sources],
             "sample_index": self.processing.sample_index,
             "processing_errors": self.processing_errors,

@@ -1,0 +1,131 @@
+"""The health topic counts every bad frame by reason: the assembler's framing/length/CRC reasons
+and, next to them, the well-formed frames the core's plausibility check blanked (issue 8, item 1).
+Through ``Daemon.on_frames`` and ``Daemon.health`` (the payload published on ``health``)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import numpy as np
+import pytest
+
+from locomon_edge.shell.runtime import Daemon, Options, implausible_frames
+
+
+def _daemon(config, tmp_path):
+    from locomon_edge.shell.outbox import Outbox
+
+    shell = config.shell.with_state_dir(tmp_path)
+    d = Daemon(config, shell, Options(replay="test"))
+    d._build()
+    d.t_start = d._health_t = time.monotonic()
+    d._health_cpu, d._clock_sync, d._loop_lag, d._utc_anchor = 0.0, False, 0.0, None
+    d.stop_event = asyncio.Event()
+    d.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
+    return d
+
+
+def _feed(d, frames, size=512):
+    for a in range(0, len(frames), size):
+        part = frames.take(slice(a, a + size))
+        d.on_frames(part, _expected(d, part))
+
+
+def _expected(d, batch):
+    from locomon_edge.canlog import bus_number
+
+    out = np.full(batch.channel.shape, -1, np.int64)
+    for i, b in enumerate(d.vehicle.bogies):
+        out[batch.channel == bus_number(b.bus)] = i
+    return out
+
+
+@pytest.fixture(scope="module")
+def six_seconds(fault_free_frames):
+    ts = fault_free_frames.timestamp
+    return fault_free_frames.take(np.flatnonzero(ts < ts.min() + 6.0))
+
+
+@pytest.mark.parametrize("kind", ["saturated", "absurd"])
+def test_implausible_frames_are_counted_by_reason_in_health(config, tmp_path, six_seconds, kind):
+    from fuzz_frames import replace_frames
+
+    from locomon_edge.canlog import bus_number
+    from locomon_edge.frames import FrameCodec
+
+    codec = FrameCodec.from_dbc(config.can.dbc_path, config.vehicle, config.can.messages)
+    frame_ids = [codec.layouts[b.name].frame_id for b in config.vehicle.bogies]
+    bus_of_id = {fid: bus_number(b.bus) for fid, b in zip(frame_ids, config.vehicle.bogies)}
+    n_ch = max(len(config.vehicle.frame_channels(b.name)) for b in config.vehicle.bogies)
+    rng = np.random.default_rng(3)
+    n_bad = 60
+    # the first second stays clean (the check learns the typical change), then 60 frames are replaced
+    t = six_seconds.timestamp
+    head = six_seconds.take(np.flatnonzero(t < t.min() + 1.0))
+    tail = replace_frames(six_seconds.take(np.flatnonzero(t >= t.min() + 1.0)), kind, n_bad, rng, frame_ids,
+                          bus_of_id, n_ch)
+
+    clean = _daemon(config, tmp_path / "clean")
+    bad = _daemon(config, tmp_path / "bad")
+    try:
+        _feed(clean, six_seconds)
+        _feed(bad, head)
+        _feed(bad, tail)
+        h0 = json.loads(json.dumps(clean.health()))  # what goes on the wire
+        h = json.loads(json.dumps(bad.health()))
+    finally:
+        clean.outbox.close()
+        bad.outbox.close()
+    assert h["processing_errors"] == 0 and h0["processing_errors"] == 0
+    assert h0["implausible_frames"]["total"] == 0 and not any(h0["implausible_frames"]["by_reason"].values())
+    imp = h["implausible_frames"]
+    # the framing/length/CRC reasons did not see these frames: they are well formed
+    assert sum(h["assembler"]["bad_frames"].values()) == 0
+    guard = bad.processing.core.plausibility
+    per = guard.health()
+    assert imp["total"] == sum(c["implausible_frames"] for c in per.values())
+    assert 0.5 * n_bad <= imp["total"] <= 2 * n_bad + 10, imp  # each replaced frame (and at most the tick after)
+    assert imp["by_bogie"] == {b: {k: int(v) for k, v in c.items()} for b, c in per.items()}
+    reasons = {k for c in per.values() for k in c} - {"implausible_frames"}
+    assert set(imp["by_reason"]) == reasons
+    for r in reasons:
+        assert imp["by_reason"][r] == sum(c[r] for c in per.values())
+    if isinstance(getattr(guard, "counts", None), dict):  # the check's own totals by reason
+        assert imp["by_reason"] == guard.counts
+    if kind == "saturated" and reasons:
+        assert imp["by_reason"]["saturated"] > 0
+    if reasons:  # every flagged frame has at least one reason
+        assert sum(imp["by_reason"].values()) >= imp["total"]
+
+
+def test_a_core_without_the_check_reports_zero():
+    class Stub:
+        pass
+
+    assert implausible_frames(Stub()) == {"total": 0, "by_reason": {}, "by_bogie": {}}
+
+
+@pytest.mark.slow
+def test_fuzz_report_says_what_the_implausible_frames_did_by_reason(config, tmp_path, six_seconds):
+    """tools/fuzz_frames.py's report: the health topic's implausible counts (by reason) for each
+    well-formed kind, none for the rejected junk (it never reaches the core)."""
+    import fuzz_frames as F
+
+    from locomon_edge.canlog import write_frames
+
+    rec = tmp_path / "six.blf"
+    write_frames(rec, six_seconds)
+    rep = F.fuzz(rec, 5000, 7, config, implausible_fraction=0.005, log=lambda *a: None)
+    assert rep["rejected"]["all_counted"] and rep["rejected"]["implausible_frames"] == 0
+    assert rep["clean"]["implausible_frames"]["total"] == 0
+    for name, entry in rep["implausible"].items():
+        c = entry["counted"]
+        assert isinstance(c["implausible_by_reason"], dict)
+        if c["implausible_by_reason"]:
+            assert sum(c["implausible_by_reason"].values()) >= c["implausible_frames"], (name, c)
+    absurd = rep["implausible"]["absurd"]["counted"]
+    assert absurd["implausible_frames"] >= rep["implausible"]["absurd"]["frames"] // 2
+    dup = rep["implausible"]["duplicate"]["counted"]
+    assert dup["implausible_frames"] == 0 and dup["duplicates"] == rep["implausible"]["duplicate"]["frames"]
