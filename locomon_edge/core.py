@@ -646,18 +646,18 @@ class MonitoringCore:
         for m in self.modules:
             theta, cov_n, P_n = sols[m.key]
             W, rows = self._estimate_layout(m)
-            S = np.diag(m.scale)
-            cov = S @ cov_n @ S
-            P = S @ P_n @ S
-            P0 = S @ np.diag(m.rls.p0) @ S
+            sc = m.scale
+            # S A S as (s_i A_ij) s_j: the same products (and bits) as the diagonal matmuls
+            cov = (cov_n * sc[:, None]) * sc[None, :]
+            P = (P_n * sc[:, None]) * sc[None, :]
+            d0 = (sc * m.rls.p0) * sc
             vals = theta.tolist()
-            stds = np.sqrt(np.maximum(np.diag(cov), 0.0)).tolist()
-            d0 = np.diag(P0)
-            ress = np.where(d0 > 0, np.sqrt(np.maximum(np.diag(P), 0.0) / np.where(d0 > 0, d0, 1.0)), 1.0).tolist()
+            stds = np.sqrt(np.maximum(cov.diagonal(), 0.0)).tolist()
+            ress = np.where(d0 > 0, np.sqrt(np.maximum(P.diagonal(), 0.0) / np.where(d0 > 0, d0, 1.0)), 1.0).tolist()
             for w in W:
                 vals.append(float(w @ theta))
                 stds.append(float(np.sqrt(max(w @ cov @ w, 0.0))))
-                num, den = float(w @ P @ w), float(w @ P0 @ w)
+                num, den = float(w @ P @ w), float((w * d0) @ w)
                 ress.append(float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0)
             used = m.rls.n_updates >= self.min_used_ticks
             frozen = bool(m.frozen)

@@ -40,11 +40,15 @@ T_NP, T_NK, T_QOUT, T_RLS_OFF, T_PAR_OFF, T_KN_OFF, T_ACC_OFF, T_COL_OFF, T_COL_
 T_N = 9
 
 
+CHUNK_TICKS = 32  # ticks per pass of the products (their rows stay in L1)
+
+
 def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_gsec: int, per_tick: int) -> int:
     """Floats of the kernel's workspace for a block of ``n_ticks`` (``per_tick`` = sum over
     modules of n_params + n_known + 2)."""
     fixed = 2 * n_sec * n_q + 10 * n_q + 2 * n_gsec * n_ang + 10 * n_ang + 4 * n_q + 4 * n_ang + n_ch + 8
-    return fixed + n_ticks * (per_tick + 2 * n_ch + 2 * n_q + 4 * n_ang + 1)
+    chunk = CHUNK_TICKS * (n_ch + 2 * n_q + 4 * n_ang + 1)
+    return fixed + chunk + n_ticks * (per_tick + n_ch)
 
 
 @njit(cache=True)
@@ -207,40 +211,29 @@ def core_block(values, valid, reset, hold,
     o += n_ang
     f = work[o:o + n_ch]
     o += n_ch
-    fT = work[o:o + n_ch * n].reshape((n_ch, n))  # held channels, transposed
-    o += n_ch * n
+    CH = CHUNK_TICKS
+    fT = work[o:o + n_ch * CH].reshape((n_ch, CH))  # held channels of a chunk, transposed
+    o += n_ch * CH
+    qT = work[o:o + n_q * CH].reshape((n_q, CH))  # q = M f
+    o += n_q * CH
+    xT = work[o:o + n_q * CH].reshape((n_q, CH))  # the slot each quantity needs, gravity corrected
+    o += n_q * CH
+    aT = work[o:o + n_ang * CH].reshape((n_ang, CH))
+    o += n_ang * CH
+    gT = work[o:o + 3 * n_ang * CH].reshape((3 * n_ang, CH))  # gravity chain slots k * n_ang + a
+    o += 3 * n_ang * CH
+    acc = work[o:o + CH]
+    o += CH
     bad = work[o:o + n * n_ch].reshape((n, n_ch))  # 1.0 where a value was lost
     o += n * n_ch
-    qT = work[o:o + n_q * n].reshape((n_q, n))  # q = M f, then the slot each quantity needs
-    o += n_q * n
-    xT = work[o:o + n_q * n].reshape((n_q, n))
-    o += n_q * n
-    aT = work[o:o + n_ang * n].reshape((n_ang, n))
-    o += n_ang * n
-    gT = work[o:o + 3 * n_ang * n].reshape((3 * n_ang, n))  # gravity chain slots k * n_ang + a
-    o += 3 * n_ang * n
-    acc = work[o:o + n]
-    o += n
     base = o
-    # -- NaN hold (the reference _fill), transposed for the products
-    nbad_block = 0
-    for t in range(n):
-        for c in range(n_ch):
-            v = values[t, c]
-            if math.isfinite(v):
-                bad[t, c] = 0.0
-            else:
-                bad[t, c] = 1.0
-                nbad_block += 1
-                v = hold[c]
-                if not math.isfinite(v):
-                    v = 0.0
-            fT[c, t] = v
-            hold[c] = v
-    # -- restart: the band-pass in the steady state of the first held row
+    # -- restart: the band-pass in the steady state of the first held row (the reference _fill)
     if reset or ctr[K_STARTED] == 0:
         for c in range(n_ch):
-            f[c] = fT[c, 0]
+            v = values[0, c]
+            if not math.isfinite(v):
+                v = hold[c]
+            f[c] = v if math.isfinite(v) else 0.0
         for r in range(n_q):
             x0 = _csr_row(m_ptr, m_col, m_dat, r, f)
             for s in range(n_sec):
@@ -251,39 +244,83 @@ def core_block(values, valid, reset, hold,
         gfo_state[...] = 0.0
         ctr[K_SINCE_RESET] = 0
         ctr[K_STARTED] = 1
-    # -- kinematics q = M f, alpha = Q f (all ticks at once)
-    _csr_ticks(m_ptr, m_col, m_dat, fT, qT, acc, False)
-    if gravity:
-        _csr_ticks(a_ptr, a_col, a_dat, fT, aT, acc, False)
-    # -- chains, tick by tick, vectorised across channels
     _to_local(sos_state, zs)
     _to_local(fo_state, fo)
     if gravity:
         _to_local(gsos_state, gzs)
         _to_local(gfo_state, gfo)
-    for t in range(n):
-        for r in range(n_q):
-            xq[r] = qT[r, t]
-        _chain_tick(n_q, xq, sos, zs, integ, hp, fo, s0, s1, s2)
-        for r in range(n_q):
-            k = qslot[r]
-            xT[r, t] = s0[r] if k == 0 else (s1[r] if k == 1 else s2[r])
+    nbad_block = 0
+    o_mod = base
+    for t0 in range(0, n, CH):
+        m_t = min(CH, n - t0)
+        fTv = fT[:, :m_t]
+        qTv = qT[:, :m_t]
+        xTv = xT[:, :m_t]
+        # -- NaN hold
+        for i in range(m_t):
+            t = t0 + i
+            for c in range(n_ch):
+                v = values[t, c]
+                if math.isfinite(v):
+                    bad[t, c] = 0.0
+                else:
+                    bad[t, c] = 1.0
+                    nbad_block += 1
+                    v = hold[c]
+                    if not math.isfinite(v):
+                        v = 0.0
+                fT[c, i] = v
+                hold[c] = v
+        # -- kinematics q = M f, alpha = Q f (the chunk's ticks at once)
+        _csr_ticks(m_ptr, m_col, m_dat, fTv, qTv, acc, False)
         if gravity:
-            for a in range(n_ang):
-                xa[a] = aT[a, t]
-            _chain_tick(n_ang, xa, gsos, gzs, integ, hp, gfo, g0, g1, g2)
-            for a in range(n_ang):
-                gT[a, t] = g0[a]
-                gT[n_ang + a, t] = g1[a]
-                gT[2 * n_ang + a, t] = g2[a]
+            _csr_ticks(a_ptr, a_col, a_dat, fTv, aT[:, :m_t], acc, False)
+        # -- chains, tick by tick, vectorised across channels
+        for i in range(m_t):
+            for r in range(n_q):
+                xq[r] = qT[r, i]
+            _chain_tick(n_q, xq, sos, zs, integ, hp, fo, s0, s1, s2)
+            for r in range(n_q):
+                k = qslot[r]
+                xT[r, i] = s0[r] if k == 0 else (s1[r] if k == 1 else s2[r])
+            if gravity:
+                for a in range(n_ang):
+                    xa[a] = aT[a, i]
+                _chain_tick(n_ang, xa, gsos, gzs, integ, hp, gfo, g0, g1, g2)
+                for a in range(n_ang):
+                    gT[a, i] = g0[a]
+                    gT[n_ang + a, i] = g1[a]
+                    gT[2 * n_ang + a, i] = g2[a]
+        if gravity:
+            # x_r -= N_r . slot_k(r)(alpha): the slot offset k * n_ang is folded into g_col
+            _csr_ticks(g_ptr, g_col, g_dat, gT[:, :m_t], xTv, acc, True)
+        # -- regressors of every module for the chunk
+        o = o_mod
+        for m in range(n_mod):
+            n_p = tab[m, T_NP]
+            n_k = tab[m, T_NK]
+            X = work[o:o + n * n_p].reshape((n, n_p))
+            o += n * n_p
+            Y = work[o:o + n]
+            o += 2 * n  # Y, W
+            K = work[o:o + n * n_k].reshape((n, n_k))
+            o += n * n_k
+            p0 = tab[m, T_PAR_OFF]
+            k0 = tab[m, T_KN_OFF]
+            im = inertia[m]
+            qo = tab[m, T_QOUT]
+            for i in range(m_t):
+                t = t0 + i
+                for j in range(n_p):
+                    X[t, j] = xT[par_q[p0 + j], i] * par_scale[p0 + j]
+                Y[t] = im * xT[qo, i]
+                for j in range(n_k):
+                    K[t, j] = xT[kn_q[k0 + j], i]
     _from_local(zs, sos_state)
     _from_local(fo, fo_state)
     if gravity:
         _from_local(gzs, gsos_state)
         _from_local(gfo, gfo_state)
-        # gravity correction x_r -= N_r . slot_k(r)(alpha): column offsets k * n_ang are folded
-        # into g_col by the caller (g_col[j] = qslot[row] * n_ang + angle)
-        _csr_ticks(g_ptr, g_col, g_dat, gT, xT, acc, True)
     # -- gating and regressors per module
     since_reset = ctr[K_SINCE_RESET]
     settle = ctr[K_SETTLE]
@@ -327,21 +364,6 @@ def core_block(values, valid, reset, hold,
             W[t] = 1.0 if (ok and since_reset + t + 1 > settle and s_ > gap_ticks) else 0.0
         since_bad[m] = s_
         gap_run[m] = gap
-        p0 = tab[m, T_PAR_OFF]
-        for j in range(n_p):
-            xr = xT[par_q[p0 + j]]
-            sc = par_scale[p0 + j]
-            for t in range(n):
-                X[t, j] = xr[t] * sc
-        xo = xT[tab[m, T_QOUT]]
-        im = inertia[m]
-        for t in range(n):
-            Y[t] = im * xo[t]
-        k0 = tab[m, T_KN_OFF]
-        for j in range(n_k):
-            xr = xT[kn_q[k0 + j]]
-            for t in range(n):
-                K[t, j] = xr[t]
         # -- the estimator
         k_used = rls_update_slice(X, Y, W, cw, rls_flat, tab[m, T_RLS_OFF], 0)
         if k_used < 0:
