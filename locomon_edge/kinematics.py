@@ -90,6 +90,16 @@ def relative_row(index: DofIndex, vehicle: Vehicle, body_other: str, p_other, bo
     return row
 
 
+RIGID_KINDS = ("motor_bearing",)  # elements stiff enough to tie their bodies together kinematically
+
+
+def _rigid_rows(index: DofIndex, vehicle: Vehicle) -> np.ndarray:
+    """(n, n_dof) rows of the relative motion along each direction of every RIGID_KINDS element."""
+    rows = [relative_row(index, vehicle, e.body_b, e.point_b_m, e.body_a, e.point_a_m, u)
+            for e in vehicle.elements if e.kind in RIGID_KINDS for u in e.directions]
+    return np.array(rows) if rows else np.zeros((0, index.n))
+
+
 def sos_integrate2(sos: np.ndarray, fs_hz: float) -> np.ndarray:
     """T^2 F: trade two zeros at z = 1 of the cascade for two trapezoid integrators
     T = dt/2 (1 + z^-1)/(1 - z^-1), exactly (factor (1 - q) -> dt/2 (1 + q), q = z^-1)."""
@@ -222,8 +232,16 @@ class Kinematics:
             self.Hp = Hdp
         else:
             # calibrated rows, solved within the design's observed DOF space: millimetre survey offsets
-            # must not make a DOF the layout cannot see "observed" through a tiny singular value
-            self.Hp = np.linalg.pinv(H @ proj, rcond=rcond)
+            # must not make a DOF the layout cannot see "observed" through a tiny singular value. An
+            # offset sensor also reads unobserved DOFs (a motor's roll and pitch beside its one vertical
+            # channel): those are completed from the observed ones through the stiff motor bearings
+            # (relative motion 0 at each bearing), a = T a_obs, so the offset is accounted for.
+            T = proj @ np.eye(self.index.n)
+            K = _rigid_rows(self.index, vehicle)
+            if K.size:
+                U = np.eye(self.index.n) - proj
+                T = proj - U @ np.linalg.pinv(K @ U, rcond=1e-9) @ K @ proj
+            self.Hp = T @ np.linalg.pinv(H @ T, rcond=rcond)
         self.observed_dof = np.diag(proj) > 1.0 - 1e-6  # fully observed (not only in a combination)
         self.C = C
         self.M = _clean(C @ self.Hp)  # (n_q, n_used)

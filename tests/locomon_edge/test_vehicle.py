@@ -40,14 +40,13 @@ def readings(vehicle, acc, gains, points):
 
 @pytest.fixture(scope="module")
 def installed():
-    """A vehicle whose sensors have 1 % gain errors and 5 mm offsets on the frame, carbody and axle boxes
-    (the motor sensors sit at their links: see README Accuracy for why their offsets cannot be surveyed out)."""
+    """A vehicle whose sensors have 1 % gain errors and 5 mm mounting offsets."""
     cfg = load_config(None, {"sensors.layout": "recommended"})
     rng = np.random.default_rng(7)
     gains, points = {}, {}
     for c in cfg.vehicle.channels:
         gains[c.name] = 1.0 + rng.uniform(-0.01, 0.01)
-        off = np.zeros(3) if c.sensor.startswith("motor") else rng.uniform(-5e-3, 5e-3, 3)
+        off = rng.uniform(-5e-3, 5e-3, 3)
         points[c.name] = np.asarray(c.point_m) + off
     return cfg, gains, points
 
@@ -70,6 +69,16 @@ def test_gain_and_position_errors_are_corrected_by_the_commissioning_record(inst
     idx = DofIndex(cfg.vehicle)
     seen = Kinematics(cfg.vehicle, np.eye(idx.n), [idx.name(i) for i in range(idx.n)]).observed_dof
     acc[:, ~seen] = 0.0
+    # an axle-hung motor moves with its wheelset (its bearings) except for its pitch about the axle;
+    # with its one vertical channel offset from the link point it reads that roll and pitch too
+    for name, body in cfg.vehicle.bodies.items():
+        if body.kind != "traction_motor":
+            continue
+        om, ow = idx.offset[name], idx.offset[f"{body.bogie}.wheelset_{body.axle}"]
+        alpha = np.stack([acc[:, ow + 3], rng.normal(size=acc.shape[0]), acc[:, ow + 5]], axis=1)
+        r = np.subtract(body.cg_m, cfg.vehicle.bodies[f"{body.bogie}.wheelset_{body.axle}"].cg_m)
+        acc[:, om:om + 3] = acc[:, ow:ow + 3] + np.cross(alpha, r)
+        acc[:, om + 3:om + 6] = alpha
     want = acc @ core.functionals.T
     s = readings(cfg.vehicle, acc, gains, points)
     full = np.array([q.observed_fraction > 1 - 1e-9 for q in core.kin.quantities])
@@ -80,6 +89,10 @@ def test_gain_and_position_errors_are_corrected_by_the_commissioning_record(inst
     np.testing.assert_allclose(fixed[:, full], want[:, full], rtol=1e-9, atol=1e-9 * scale)  # ... and corrected
     # the secondary lateral deflection (carbody minus frame lateral: Ksy's regressor) in particular
     i = core.quantity_names.index("A.lateral.Ksy")
+    assert abs(raw[:, i] - want[:, i]).max() > 1e-3 * abs(want[:, i]).max()
+    assert abs(fixed[:, i] - want[:, i]).max() < 1e-9 * abs(want[:, i]).max()
+    # and the motor link (Kmz's regressor), which needs the motor's roll and pitch beside its one channel
+    i = core.quantity_names.index("A.vertical.Kmz1")
     assert abs(raw[:, i] - want[:, i]).max() > 1e-3 * abs(want[:, i]).max()
     assert abs(fixed[:, i] - want[:, i]).max() < 1e-9 * abs(want[:, i]).max()
 
