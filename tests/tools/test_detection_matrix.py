@@ -111,3 +111,15 @@ def test_the_sweep_covers_each_bogie_each_damper_failed_and_each_spring_kind_dou
                 scaled.setdefault(el.split(".")[1], set()).add(factor)
         assert scaled == {k: {2.0, 0.5} for k in ("primary_spring", "secondary_spring", "motor_link")}
     assert {c for c, _ in dm.sweep_cases("A")}.isdisjoint({c for c, _ in dm.sweep_cases("B")})
+
+
+@pytest.mark.slow
+def test_commissioned_config_carries_the_simulated_installations_gains(cfg, tmp_path, monkeypatch):
+    monkeypatch.setattr(dm, "CONFIG", dm.snapshot_config(dm.CONFIG, tmp_path / "cfg"))
+    cols, record = dm.simulate(dm.scenario("comm", 35, "recommended", 2.0), with_record=True)
+    assert set(record["channels"]) <= set(cols)
+    c2 = dm.commissioned_config(cfg, record, "recommended")
+    assert c2.commissioning is not None
+    gains = {c.name: c.gain for c in c2.vehicle.channels_all if c.name in record["channels"]}
+    assert gains == pytest.approx({n: v["gain"] for n, v in record["channels"].items()}, rel=1e-5)
+    assert max(abs(g - 1.0) for g in gains.values()) > 1e-3  # the installation's 1 % scale factors
