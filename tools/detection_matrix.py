@@ -1,6 +1,7 @@
 """Detection matrix (issue 4 acceptance): simulator -> MonitoringCore -> Diagnoser, per layout.
 
-    python tools/detection_matrix.py [--full] [--layouts recommended paper] [--json OUT.json] [--readme README.md]
+    python tools/detection_matrix.py [--full] [--commissioning] [--layouts recommended paper] [--json OUT.json]
+                                     [--readme README.md]
 
 For each layout it runs, with the simulator's default sensor errors:
 
@@ -18,6 +19,10 @@ For each layout it runs, with the simulator's default sensor errors:
 * time to alarm at 100 km/h for the yaw pair and one yaw damper failed from the start, and for one
   yaw damper failing in service ``--onset-s`` into a run after the core and diagnoser state were
   restored from a checkpoint of an earlier healthy run.
+
+``--commissioning``: the core of each run gets that simulated installation's commissioning record
+(tilt/flip-test gains, surveyed points; ``simulator.run.commissioning_record``), as a commissioned
+vehicle in service has; without it the sensor errors reach the core uncorrected.
 
 The reduced default (minutes) uses shorter runs and fewer fault-free seeds than ``--full``; the
 JSON and the README table say which. The speed is given to the diagnoser (its gating uses it);
