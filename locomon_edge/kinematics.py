@@ -220,10 +220,10 @@ class Kinematics:
         for r, ci in enumerate(self.used):
             c = chans[ci]
             o = self.index.offset[c.body]
-            # commissioning: the reading is gain * (1) at the surveyed point (Channel.installed_m), so
-            # the rows carry the measured gain and H^+ divides by it
-            H[r, o : o + 6] = c.gain * point_row(vehicle.bodies[c.body], c.installed_m, c.direction)
-            Gm[r, o : o + 6] = c.gain * gravity_row(c.direction)
+            # commissioning: the reading is gain * (1) at the surveyed point along the commissioned axis
+            # (Channel.installed_m, installed_axis), so the rows carry the measured gain and H^+ divides by it
+            H[r, o : o + 6] = c.gain * point_row(vehicle.bodies[c.body], c.installed_m, c.installed_axis)
+            Gm[r, o : o + 6] = c.gain * gravity_row(c.installed_axis)
             Hd[r, o : o + 6] = point_row(vehicle.bodies[c.body], c.point_m, c.direction)
         self.H = H
         Hdp = np.linalg.pinv(Hd, rcond=rcond) if H.size else np.zeros((self.index.n, 0))

@@ -81,11 +81,17 @@ class Channel:
     # surveyed as-installed point (vehicle coordinates); point_m stays the design point
     gain: float = 1.0
     surveyed_m: Vec3 | None = None
+    measured_axis: Vec3 | None = None  # sensitive axis in body axes as commissioned; direction = design
 
     @property
     def installed_m(self) -> Vec3:
         """Where the sensor is: the surveyed point if the commissioning record has one, else the design point."""
         return self.surveyed_m if self.surveyed_m is not None else self.point_m
+
+    @property
+    def installed_axis(self) -> Vec3:
+        """The sensitive axis: the commissioned one if the record has it, else the design direction."""
+        return self.measured_axis if self.measured_axis is not None else self.direction
 
 
 @dataclass(frozen=True)
@@ -489,12 +495,14 @@ def check_vehicle(v: Vehicle, problems: Problems) -> None:
 # wrong range setting), not a calibration; a survey this far from the design point is a wrong record.
 GAIN_LIMITS = (0.8, 1.25)
 SURVEY_TOLERANCE_M = 0.05
+AXIS_TOLERANCE_DEG = 5.0
 
 
 @dataclass(frozen=True)
 class ChannelCalibration:
     gain: float  # measured sensitivity relative to nominal: reading = gain * specific force (+ bias)
     at_m: Vec3 | None  # surveyed as-installed point, vehicle coordinates; None = design point
+    axis: Vec3 | None = None  # commissioned sensitive axis (unit, body axes); None = design direction
 
 
 @dataclass(frozen=True)
@@ -507,6 +515,7 @@ class Commissioning:
     method: str
     gain_uncertainty: float  # 1-sigma, relative, of each measured gain
     position_uncertainty_m: float  # 1-sigma per coordinate of each surveyed point
+    axis_uncertainty_rad: float  # 1-sigma per component of each commissioned axis
     channels: dict[str, ChannelCalibration] = field(hash=False)
 
 
@@ -517,12 +526,16 @@ def parse_commissioning(sec: Section, vehicle: Vehicle, path: str) -> Commission
         vehicle_id: <vehicle.id>          # must match the config's vehicle
         date: "2026-12-13"                # optional, free text
         method: "..."                     # optional, free text
-        uncertainty: {gain: 0.001, position_m: 0.001}   # 1-sigma of the measurements (optional)
+        uncertainty: {gain: 0.001, position_m: 0.001, axis_rad: 0.001}   # 1-sigma (optional)
         channels:                         # any subset of the vehicle's channels, by channel name
-          A.axlebox_1L.z: {gain: 1.0043, at_m: [6.203, 1.001, 0.552]}   # at_m optional
+          A.axlebox_1L.z: {gain: 1.0043, at_m: [6.203, 1.001, 0.552], axis: [0.002, -0.004, 1.0]}
 
-    gain in GAIN_LIMITS; at_m within SURVEY_TOLERANCE_M of the channel's design point. Problems are
-    recorded on ``sec`` (key path and bad value), never raised here."""
+    gain in GAIN_LIMITS (the sensitivity along ``axis``, or along the design direction without it);
+    at_m (optional) within SURVEY_TOLERANCE_M of the channel's design point; axis (optional: the
+    sensitive axis in body axes, e.g. its tilt toward vertical from a static reading on level track
+    with the flip test's bias removed, in-plane from the survey of the mounting face) a unit vector
+    within AXIS_TOLERANCE_DEG of the design direction. Problems are recorded on ``sec`` (key path and
+    bad value), never raised here."""
     version = sec.int("schema_version")
     if version and version != 1:
         sec.error("schema_version", f"must be 1 (got {version!r})")
@@ -534,6 +547,7 @@ def parse_commissioning(sec: Section, vehicle: Vehicle, path: str) -> Commission
     usec = sec.section("uncertainty", {})
     ug = usec.float("gain", 0.0, min=0.0, max=0.05)
     up = usec.float("position_m", 0.0, min=0.0, max=SURVEY_TOLERANCE_M)
+    ua = usec.float("axis_rad", 0.0, min=0.0, max=math.radians(AXIS_TOLERANCE_DEG))
     usec.reject_unknown()
     csec = sec.section("channels")
     names = {c.name: c for c in vehicle.channels_all}
@@ -559,10 +573,24 @@ def parse_commissioning(sec: Section, vehicle: Vehicle, path: str) -> Commission
                                     f"(more than {SURVEY_TOLERANCE_M} m: wrong sensor or wrong record) (got {list(xyz)})")
                 else:
                     at = tuple(xyz)
+        axis = None
+        if c.has("axis"):
+            n = c.floats("axis", length=3)
+            if len(n) == 3 and all(v == v for v in n):
+                norm = math.sqrt(sum(v * v for v in n))
+                cos = sum(a * b for a, b in zip(n, ch.direction)) / norm if norm > 0 else -1.0
+                if abs(norm - 1.0) > 1e-3:
+                    c.error("axis", f"must be a unit vector (|axis| = {norm:.4f}) (got {list(n)})")
+                elif cos < math.cos(math.radians(AXIS_TOLERANCE_DEG)):
+                    ang = math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+                    c.error("axis", f"is {ang:.1f} deg from the design axis {ch.axis} (more than {AXIS_TOLERANCE_DEG} deg: "
+                                    f"wrong mounting or wrong record) (got {list(n)})")
+                else:
+                    axis = tuple(v / norm for v in n)
         c.reject_unknown()
-        out[name] = ChannelCalibration(gain if gain == gain and gain > 0 else 1.0, at)
+        out[name] = ChannelCalibration(gain if gain == gain and gain > 0 else 1.0, at, axis)
     sec.reject_unknown()
-    return Commissioning(path, vid, date, method, ug, up, out)
+    return Commissioning(path, vid, date, method, ug, up, ua, out)
 
 
 def apply_commissioning(vehicle: Vehicle, rec: Commissioning | None) -> Vehicle:
@@ -574,5 +602,6 @@ def apply_commissioning(vehicle: Vehicle, rec: Commissioning | None) -> Vehicle:
     chans = []
     for c in vehicle.channels_all:
         cal = rec.channels.get(c.name)
-        chans.append(c if cal is None else dataclasses.replace(c, gain=cal.gain, surveyed_m=cal.at_m))
+        chans.append(c if cal is None else dataclasses.replace(c, gain=cal.gain, surveyed_m=cal.at_m,
+                                                               measured_axis=cal.axis))
     return dataclasses.replace(vehicle, channels_all=tuple(chans))

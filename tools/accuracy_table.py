@@ -111,6 +111,7 @@ def perturbed_records(record: Path, draws: int, seed: int = 99) -> list[Path]:
     base = load_yaml(record)
     ug = float(base.get("uncertainty", {}).get("gain", 0.0))
     up = float(base.get("uncertainty", {}).get("position_m", 0.0))
+    ua = float(base.get("uncertainty", {}).get("axis_rad", 0.0))
     rng = np.random.default_rng(seed)
     out = []
     for k in range(draws):
@@ -124,12 +125,16 @@ def perturbed_records(record: Path, draws: int, seed: int = 99) -> list[Path]:
                 if pkg not in shift:
                     shift[pkg] = up * rng.standard_normal(3)
                 c["at_m"] = [float(x) for x in np.asarray(c["at_m"], float) + shift[pkg]]
+            if "axis" in c:
+                n = np.asarray(c["axis"], float) + ua * rng.standard_normal(3)
+                c["axis"] = [float(x) for x in n / np.linalg.norm(n)]
             rec["channels"][name] = c
         lines = [f"schema_version: {rec['schema_version']}", f"vehicle_id: {rec['vehicle_id']}",
-                 f"uncertainty: {{gain: {ug!r}, position_m: {up!r}}}", "channels:"]
+                 f"uncertainty: {{gain: {ug!r}, position_m: {up!r}, axis_rad: {ua!r}}}", "channels:"]
         for name, c in rec["channels"].items():
             at = f", at_m: [{', '.join(repr(x) for x in c['at_m'])}]" if "at_m" in c else ""
-            lines.append(f"  {name}: {{gain: {c['gain']!r}{at}}}")
+            ax = f", axis: [{', '.join(repr(x) for x in c['axis'])}]" if "axis" in c else ""
+            lines.append(f"  {name}: {{gain: {c['gain']!r}{at}{ax}}}")
         path = record.with_name(f"{record.stem}_draw{k}.yaml")
         path.write_text("\n".join(lines) + "\n")
         out.append(path)

@@ -18,15 +18,16 @@ def write_record(path: Path, vehicle_id: str, channels: dict) -> Path:
              "channels:"]
     for name, c in channels.items():
         parts = [f"gain: {c['gain']!r}"]
-        if "at_m" in c:
-            parts.append("at_m: [" + ", ".join(repr(float(x)) for x in c["at_m"]) + "]")
+        for key in ("at_m", "axis"):
+            if key in c:
+                parts.append(f"{key}: [" + ", ".join(repr(float(x)) for x in c[key]) + "]")
         lines.append(f"  {name}: {{{', '.join(parts)}}}")
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def readings(vehicle, acc, gains, points):
-    """Independent forward model of the installed sensors: gain * d . (a_cg + alpha x (P - cg))."""
+def readings(vehicle, acc, gains, points, axes):
+    """Independent forward model of the installed sensors: gain * n . (a_cg + alpha x (P - cg))."""
     idx = DofIndex(vehicle)
     out = np.full((acc.shape[0], len(vehicle.channels_all)), np.nan)
     for j, c in enumerate(vehicle.channels_all):
@@ -34,31 +35,38 @@ def readings(vehicle, acc, gains, points):
             continue
         o = idx.offset[c.body]
         r = np.asarray(points[c.name]) - np.asarray(vehicle.bodies[c.body].cg_m)
-        out[:, j] = gains[c.name] * ((acc[:, o:o + 3] + np.cross(acc[:, o + 3:o + 6], r)) @ np.asarray(c.direction))
+        out[:, j] = gains[c.name] * ((acc[:, o:o + 3] + np.cross(acc[:, o + 3:o + 6], r)) @ axes[c.name])
     return out
 
 
 @pytest.fixture(scope="module")
 def installed():
-    """A vehicle whose sensors have 1 % gain errors and 5 mm mounting offsets."""
+    """A vehicle whose sensors have 1 % gain errors, 5 mm mounting offsets and 0.5 deg misalignments."""
     cfg = load_config(None, {"sensors.layout": "recommended"})
     rng = np.random.default_rng(7)
-    gains, points = {}, {}
+    gains, points, axes = {}, {}, {}
     for c in cfg.vehicle.channels:
         gains[c.name] = 1.0 + rng.uniform(-0.01, 0.01)
         off = rng.uniform(-5e-3, 5e-3, 3)
         points[c.name] = np.asarray(c.point_m) + off
-    return cfg, gains, points
+        n = np.asarray(c.direction) + rng.uniform(-0.006, 0.006, 3)
+        axes[c.name] = n / np.linalg.norm(n)
+    return cfg, gains, points, axes
 
 
-def test_gain_and_position_errors_are_corrected_by_the_commissioning_record(installed, tmp_path):
-    cfg, gains, points = installed
-    rec = write_record(tmp_path / "rec.yaml", cfg.vehicle.id,
-                       {n: {"gain": gains[n], "at_m": points[n]} for n in gains})
+def record_of(installed):
+    _, gains, points, axes = installed
+    return {n: {"gain": gains[n], "at_m": points[n], "axis": axes[n]} for n in gains}
+
+
+def test_gain_position_and_axis_errors_are_corrected_by_the_commissioning_record(installed, tmp_path):
+    cfg, gains, points, axes = installed
+    rec = write_record(tmp_path / "rec.yaml", cfg.vehicle.id, record_of(installed))
     cal = load_config(None, {"sensors.layout": "recommended", "commissioning.file": str(rec)})
     assert cal.commissioning is not None and len(cal.commissioning.channels) == len(gains)
     ch = cal.vehicle.channel("A.carbody_lateral.y")
     assert ch.gain == gains[ch.name] and ch.installed_m == tuple(points[ch.name])
+    np.testing.assert_allclose(ch.installed_axis, axes[ch.name], rtol=0, atol=1e-15)
     assert ch.point_m == cfg.vehicle.channel(ch.name).point_m  # design point kept (diagnosis pairs by it)
     assert cal.config_hash != cfg.config_hash
     core = MonitoringCore(cfg)
@@ -80,7 +88,7 @@ def test_gain_and_position_errors_are_corrected_by_the_commissioning_record(inst
         acc[:, om:om + 3] = acc[:, ow:ow + 3] + np.cross(alpha, r)
         acc[:, om + 3:om + 6] = alpha
     want = acc @ core.functionals.T
-    s = readings(cfg.vehicle, acc, gains, points)
+    s = readings(cfg.vehicle, acc, gains, points, axes)
     full = np.array([q.observed_fraction > 1 - 1e-9 for q in core.kin.quantities])
     raw = Kinematics(cfg.vehicle, core.functionals, core.quantity_names).accelerations(s)
     fixed = Kinematics(cal.vehicle, core.functionals, core.quantity_names).accelerations(s)
@@ -98,9 +106,8 @@ def test_gain_and_position_errors_are_corrected_by_the_commissioning_record(inst
 
 
 def test_a_record_keeps_what_the_layout_observes(installed, tmp_path):
-    cfg, gains, points = installed
-    rec = write_record(tmp_path / "rec.yaml", cfg.vehicle.id,
-                       {n: {"gain": gains[n], "at_m": points[n]} for n in gains})
+    cfg = installed[0]
+    rec = write_record(tmp_path / "rec.yaml", cfg.vehicle.id, record_of(installed))
     cal = load_config(None, {"sensors.layout": "recommended", "commissioning.file": str(rec)})
     idx = DofIndex(cfg.vehicle)
     a = Kinematics(cfg.vehicle, np.eye(idx.n), [idx.name(i) for i in range(idx.n)])
@@ -131,6 +138,8 @@ def test_bad_record_names_every_key_and_value_at_once(tmp_path):
         "A.axlebox_1L.z": {"gain": 2.0},
         "A.axlebox_9L.z": {"gain": 1.0},
         "A.frame_RL.z": {"gain": 1.0, "at_m": far},
+        "A.frame_RL.y": {"gain": 1.0, "axis": [0.0, 0.9, 0.1]},
+        "A.frame_FL.y": {"gain": 1.0, "axis": [0.0, 0.9848, 0.1736]},
     })
     rec.write_text(rec.read_text() + "  A.motor_1.z: {gian: 1.0}\n")
     data = load_yaml(DEFAULT_CONFIG)
@@ -144,7 +153,9 @@ def test_bad_record_names_every_key_and_value_at_once(tmp_path):
     assert "commissioning[bad.yaml].channels.A.axlebox_9L.z: unknown channel (got 'A.axlebox_9L.z')" in text
     assert "commissioning[bad.yaml].channels.A.frame_RL.z.at_m: surveyed point is 0.200 m" in text
     assert "commissioning[bad.yaml].channels.A.motor_1.z.gain: missing required key" in text
-    assert len(info.value.problems) == 5
+    assert "commissioning[bad.yaml].channels.A.frame_RL.y.axis: must be a unit vector" in text
+    assert "commissioning[bad.yaml].channels.A.frame_FL.y.axis: is 10.0 deg from the design axis y" in text
+    assert len(info.value.problems) == 7
 
 
 def test_missing_record_file_and_bad_file_key(tmp_path):

@@ -536,7 +536,7 @@ def test_commissioning_record_measures_the_installation_within_its_uncertainty(s
     assert set(cfg.commissioning.channels) == set(short_run.sensor_names)
     assert cfg.commissioning.gain_uncertainty == pytest.approx(1e-3)
     g_meas = np.array([cfg.vehicle.channel(n).gain for n in short_run.sensor_names])
-    g_true = np.array([(1 + errs[n]["scale_factor"]) * np.cos(errs[n]["misalignment_rad"]) for n in short_run.sensor_names])
+    g_true = np.array([1 + errs[n]["scale_factor"] for n in short_run.sensor_names])
     rel = g_meas / g_true - 1
     assert np.abs(g_true - 1).max() > 0.005  # the 1 % scale factors are on in the recording ...
     assert 0.5e-3 < rel.std() < 2e-3 and np.abs(rel).max() < 5e-3  # ... and measured to 0.1 %
@@ -546,5 +546,10 @@ def test_commissioning_record_measures_the_installation_within_its_uncertainty(s
         p_err.append(np.array(ch.installed_m) - np.array(ch.point_m) - np.array(errs[n]["position_error_m"]))
     p_err = np.array(p_err)
     assert 0.5e-3 < p_err.std() < 2e-3 and np.abs(p_err).max() < 5e-3
+    # the axis as installed (misaligned up to 0.5 deg), measured to 0.05 deg
+    mis = np.array([errs[n]["misalignment_rad"] for n in short_run.sensor_names])
+    a_err = np.array([np.arccos(np.clip(np.dot(cfg.vehicle.channel(n).installed_axis, errs[n]["axis_in_body"]), -1, 1))
+                      for n in short_run.sensor_names])
+    assert mis.max() > np.radians(0.3) and np.degrees(a_err).max() < 0.3 and np.degrees(np.median(a_err)) < 0.12
     # one survey per sensor package: its axes share the surveyed point
     assert cfg.vehicle.channel("A.axlebox_1L.z").installed_m == cfg.vehicle.channel("A.axlebox_1L.x").installed_m

@@ -359,31 +359,38 @@ def truth_document(res: Result) -> dict:
 def commissioning_record(res: Result) -> dict:
     """The commissioning record this installation would give (schema: vehicle.parse_commissioning).
 
-    Per fitted channel, the sensitivity a tilt/flip test against +-1 g measures, (1 + scale factor)
-    cos(misalignment) (1 + e_g), and per sensor package the surveyed point, design + mounting error
-    + e_p per coordinate; e_g, e_p normal with the scenario's ``commissioning`` 1-sigma, drawn from
-    the seed (their own stream: the recording does not change)."""
+    Per fitted channel, the sensitivity a tilt/flip test against +-1 g measures along the sensor's own
+    axis, (1 + scale factor)(1 + e_g); the axis as installed (its tilt toward vertical from a static
+    reading on level track with the flip test's bias removed, in-plane from the survey of the mounting
+    face), the true misaligned axis + e_a per component, renormalised; and per sensor package the
+    surveyed point, design + mounting error + e_p per coordinate. e_g, e_a, e_p normal with the
+    scenario's ``commissioning`` 1-sigma, drawn from the seed (their own stream: the recording does
+    not change)."""
     scn = res.scenario
     cs = scn.commissioning
     rng = np.random.default_rng([scn.seed, 7373])
     sg = cs.gain_uncertainty_pct * 1e-2
     sp = cs.position_uncertainty_mm * 1e-3
+    sa = math.radians(cs.axis_uncertainty_deg)
     survey: dict[str, np.ndarray] = {}
     chans = {}
     for ch in res.cfg.vehicle.channels:
         err = res.sensor_errors[ch.name]
-        gain = (1.0 + err["scale_factor"]) * math.cos(err["misalignment_rad"]) * (1.0 + sg * rng.standard_normal())
+        gain = (1.0 + err["scale_factor"]) * (1.0 + sg * rng.standard_normal())
+        axis = np.asarray(err["axis_in_body"]) + sa * rng.standard_normal(3)
+        axis /= np.linalg.norm(axis)
         key = f"{ch.bogie}.{ch.sensor}"
         if key not in survey:
             survey[key] = np.array(ch.point_m) + np.array(err["position_error_m"]) + sp * rng.standard_normal(3)
-        chans[ch.name] = {"gain": float(gain), "at_m": [float(x) for x in survey[key]]}
+        chans[ch.name] = {"gain": float(gain), "at_m": [float(x) for x in survey[key]],
+                          "axis": [float(x) for x in axis]}
     return {
         "schema_version": 1,
         "vehicle_id": res.cfg.vehicle.id,
         "date": "simulated",
         "method": (f"simulated installation (scenario {scn.name}, seed {scn.seed}): tilt/flip test against +-1 g, "
                    f"survey of the mounting points"),
-        "uncertainty": {"gain": sg, "position_m": sp},
+        "uncertainty": {"gain": sg, "position_m": sp, "axis_rad": sa},
         "channels": chans,
     }
 
@@ -393,11 +400,12 @@ def write_commissioning(path: Path, rec: dict) -> None:
     lines = ["# Commissioning record (simulated installation; schema: locomon_edge/vehicle.py parse_commissioning)",
              f"schema_version: {rec['schema_version']}", f"vehicle_id: {rec['vehicle_id']}", f"date: {rec['date']}",
              f"method: \"{rec['method']}\"",
-             f"uncertainty: {{gain: {rec['uncertainty']['gain']:.6g}, position_m: {rec['uncertainty']['position_m']:.6g}}}",
+             "uncertainty: {" + ", ".join(f"{k}: {v:.6g}" for k, v in rec["uncertainty"].items()) + "}",
              "channels:"]
     for name, c in rec["channels"].items():
         at = ", ".join(f"{x:.5f}" for x in c["at_m"])
-        lines.append(f"  {name}: {{gain: {c['gain']:.6f}, at_m: [{at}]}}")
+        ax = ", ".join(f"{x:.7f}" for x in c["axis"])
+        lines.append(f"  {name}: {{gain: {c['gain']:.6f}, at_m: [{at}], axis: [{ax}]}}")
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 

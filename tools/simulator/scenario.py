@@ -15,9 +15,10 @@ Keys (defaults in brackets; every value the paper does not give is listed in REA
     layout: paper | recommended                                   [config's sensors.layout]
     sensor_errors: {enabled [true], noise_ug_per_rthz [100], bias_mg_rms [2], scale_factor_pct [1],
                     misalignment_deg [0.5], position_error_mm [5], anti_alias_hz [250], anti_alias_order [4]}
-    commissioning: {gain_uncertainty_pct [0.1], position_uncertainty_mm [1.0]}  (1-sigma of the
-                    installation's tilt/flip test and survey: the simulator writes commissioning.yaml,
-                    the record that installation would give, true errors measured with these errors)
+    commissioning: {gain_uncertainty_pct [0.1], position_uncertainty_mm [1.0], axis_uncertainty_deg [0.05]}
+                   (1-sigma of the installation's tilt/flip test, survey and level-track reading: the
+                   simulator writes commissioning.yaml, the record that installation would give, the
+                   true errors measured with these errors)
     wheel_rail: {conicity [0.15], friction [0.3], kalker_factor [1.0], flange_clearance_mm [8],
                  flange_stiffness_n_per_m [30e6], contact_stiffness_n_per_m [1.5e9] (per wheel),
                  contact_damping_n_s_per_m [0] (per wheel), rail_crown_radius_m [0.3], min_creep_speed_m_s [5],
@@ -100,6 +101,7 @@ class CommissioningSurvey:
 
     gain_uncertainty_pct: float = 0.1  # tilt/flip test against +-1 g
     position_uncertainty_mm: float = 1.0  # per coordinate, survey of the mounting point
+    axis_uncertainty_deg: float = 0.05  # per component: static level-track reading, survey of the mounting face
 
 
 @dataclass(frozen=True)
@@ -300,6 +302,7 @@ def parse_scenario(data: Any, path: Path | None = None, overrides: dict[str, Any
     commissioning = CommissioningSurvey(
         gain_uncertainty_pct=cs.float("gain_uncertainty_pct", dc.gain_uncertainty_pct, min=0.0, max=5.0),
         position_uncertainty_mm=cs.float("position_uncertainty_mm", dc.position_uncertainty_mm, min=0.0, max=50.0),
+        axis_uncertainty_deg=cs.float("axis_uncertainty_deg", dc.axis_uncertainty_deg, min=0.0, max=5.0),
     )
     cs.reject_unknown()
 
