@@ -647,18 +647,20 @@ class MonitoringCore:
             theta, cov_n, P_n = sols[m.key]
             W, rows = self._estimate_layout(m)
             sc = m.scale
-            # S A S as (s_i A_ij) s_j: the same products (and bits) as the diagonal matmuls
-            cov = (cov_n * sc[:, None]) * sc[None, :]
-            P = (P_n * sc[:, None]) * sc[None, :]
+            # S A S as (s_i A_ij) s_j: the same products (and bits) as the diagonal matmuls; scale
+            # and p0 are > 0, so the prior's diagonal d0 is too
             d0 = (sc * m.rls.p0) * sc
             vals = theta.tolist()
-            stds = np.sqrt(np.maximum(cov.diagonal(), 0.0)).tolist()
-            ress = np.where(d0 > 0, np.sqrt(np.maximum(P.diagonal(), 0.0) / np.where(d0 > 0, d0, 1.0)), 1.0).tolist()
-            for w in W:
-                vals.append(float(w @ theta))
-                stds.append(float(np.sqrt(max(w @ cov @ w, 0.0))))
-                num, den = float(w @ P @ w), float((w * d0) @ w)
-                ress.append(float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0)
+            stds = np.sqrt(np.maximum((cov_n.diagonal() * sc) * sc, 0.0)).tolist()
+            ress = np.sqrt(np.maximum((P_n.diagonal() * sc) * sc, 0.0) / d0).tolist()
+            if W.shape[0]:
+                cov = (cov_n * sc[:, None]) * sc[None, :]
+                P = (P_n * sc[:, None]) * sc[None, :]
+                for w in W:
+                    vals.append(float(w @ theta))
+                    stds.append(float(np.sqrt(max(w @ cov @ w, 0.0))))
+                    num, den = float(w @ P @ w), float((w * d0) @ w)
+                    ress.append(float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0)
             used = m.rls.n_updates >= self.min_used_ticks
             frozen = bool(m.frozen)
             key = m.key

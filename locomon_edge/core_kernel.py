@@ -321,7 +321,13 @@ def core_block(values, valid, reset, hold,
     if gravity:
         _from_local(gzs, gsos_state)
         _from_local(gfo, gfo_state)
-    # -- gating and regressors per module
+    # -- gating per module
+    block_clean = nbad_block == 0
+    if block_clean:
+        for t in range(n):
+            for b in range(n_bus):
+                if not valid[t, b]:
+                    block_clean = False
     since_reset = ctr[K_SINCE_RESET]
     settle = ctr[K_SETTLE]
     gap_ticks = ctr[K_GAP]
@@ -343,7 +349,11 @@ def core_block(values, valid, reset, hold,
         gap = gap_run[m]
         c0 = tab[m, T_COL_OFF]
         c1 = tab[m, T_COL_END]
-        for t in range(n):
+        if block_clean and gap == 0:  # the common case: every tick ok, no gap to restart the count
+            for t in range(n):
+                s_ += 1
+                W[t] = 1.0 if (since_reset + t + 1 > settle and s_ > gap_ticks) else 0.0
+        for t in range(0 if not (block_clean and gap == 0) else n, n):
             ok = True
             for b in range(n_bus):
                 if need_bus[m, b] and not valid[t, b]:

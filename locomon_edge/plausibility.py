@@ -93,8 +93,8 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     columns, frame_cols likewise all its columns; residual rows i: (I - H H^+) as CSR
     (r_ptr, r_col, r_dat) over the full columns, r_sd = sqrt(R_cc), r_bogie the bus of the row's
     channel, r_mean its tracked offset; counts (1 + n_reasons, n_bus) int64 (frames, then per
-    reason); out_v, out_valid receive the blanked block; flag (n, n_bus) int64 and work
-    (2 n_ch + 1) scratch."""
+    reason); out_v, out_valid receive the blanked block, written only when the return value
+    is > 0 (else the block is unchanged); flag (n, n_bus) int64 and work (3 n_ch) scratch."""
     n, n_ch = v.shape
     n_bus = valid.shape[1]
     if reset:
@@ -103,19 +103,26 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     learning = seen < warmup_ticks
     lim = work[:n_ch]
     ssum = work[n_ch:2 * n_ch]
+    dcur = work[2 * n_ch:3 * n_ch]
     for c in range(n_ch):
         if learning:
             lim[c] = par[P_WARMFRAC] * rng[c]
         else:
             s = scale[c]
             lim[c] = par[P_JUMP] * (s if (s != s or s > par[P_FLOOR]) else par[P_FLOOR])  # NaN stays NaN
+        if not math.isfinite(lim[c]):
+            lim[c] = np.inf  # an unknown limit: the channel's jump is not counted as known
         ssum[c] = 0.0
     cnt = np.zeros(n_ch, np.int64)
     minfrac = par[P_MINFRAC]
     thr = par[P_RTHR]
     ralpha = par[P_RALPHA]
     n_res = r_ptr.shape[0] - 1
+    any_block = False
     for t in range(n):
+        for c in range(n_ch):  # |change| from the previous tick (NaN where either is unknown)
+            prev = last[c] if t == 0 else v[t - 1, c]
+            dcur[c] = abs(v[t, c] - prev)
         any_flag = False
         for b in range(n_bus):
             nk = 0
@@ -125,9 +132,8 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
             for j in range(fit_ptr[b], fit_ptr[b + 1]):
                 c = fit_cols[j]
                 x = v[t, c]
-                prev = last[c] if t == 0 else v[t - 1, c]
-                d = abs(x - prev)
-                if math.isfinite(d) and math.isfinite(lim[c]):
+                d = dcur[c]
+                if math.isfinite(d) and lim[c] != np.inf:
                     nk += 1
                     if d > lim[c]:
                         nbig += 1
@@ -170,10 +176,11 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
             if best >= 0 and bestz > thr:
                 flag[t, r_bogie[best]] |= 4
                 any_flag = True
-        if not any_flag:  # learn the typical change from ticks accepted for every bogie
+        if any_flag:
+            any_block = True
+        else:  # learn the typical change from ticks accepted for every bogie
             for c in range(n_ch):
-                prev = last[c] if t == 0 else v[t - 1, c]
-                d = abs(v[t, c] - prev)
+                d = dcur[c]
                 if math.isfinite(d):
                     ssum[c] += d
                     cnt[c] += 1
@@ -187,26 +194,27 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
                 a = min(1.0, cnt[c] / tau)
                 scale[c] = (1.0 - a) * scale[c] + a * mean
     total = 0
-    for t in range(n):
-        for c in range(n_ch):
-            out_v[t, c] = v[t, c]
-        for b in range(n_bus):
-            out_valid[t, b] = valid[t, b]
-    for t in range(n):
-        for b in range(n_bus):
-            fl = flag[t, b]
-            if fl == 0:
-                continue
-            total += 1
-            counts[0, b] += 1
-            for k in range(counts.shape[0] - 1):
-                if fl & (1 << k):
-                    counts[1 + k, b] += 1
-            for j in range(frame_ptr[b], frame_ptr[b + 1]):
-                out_v[t, frame_cols[j]] = np.nan
-            out_valid[t, b] = False
+    if any_block:  # out_v, out_valid are written only when something was flagged
+        for t in range(n):
+            for c in range(n_ch):
+                out_v[t, c] = v[t, c]
+            for b in range(n_bus):
+                out_valid[t, b] = valid[t, b]
+        for t in range(n):
+            for b in range(n_bus):
+                fl = flag[t, b]
+                if fl == 0:
+                    continue
+                total += 1
+                counts[0, b] += 1
+                for k in range(counts.shape[0] - 1):
+                    if fl & (1 << k):
+                        counts[1 + k, b] += 1
+                for j in range(frame_ptr[b], frame_ptr[b + 1]):
+                    out_v[t, frame_cols[j]] = np.nan
+                out_valid[t, b] = False
     for c in range(n_ch):  # the last finite value of each channel (NaN entries keep the previous one)
-        x = out_v[n - 1, c]
+        x = out_v[n - 1, c] if any_block else v[n - 1, c]
         if math.isfinite(x):
             last[c] = x
     return total
@@ -360,7 +368,7 @@ class FramePlausibility:
         self._par[P_RTHR] = s.kinematic_residual_m_s2 if rows.size else 0.0
         self._par[P_RALPHA] = 1.0 / max(1.0, s.kinematic_residual_tau_s * self.rate)
         self._counts = np.zeros((1 + len(REASONS), len(self.bogies)), np.int64)
-        self._work = np.zeros(2 * col + 1)
+        self._work = np.zeros(3 * col + 1)
         self._bufs = (np.zeros((0, col)), np.zeros((0, len(self.bogies)), bool), np.zeros((0, len(self.bogies)), np.int64))
         self.reset()
 
@@ -388,16 +396,17 @@ class FramePlausibility:
         return self._bufs[0][:n], self._bufs[1][:n], self._bufs[2][:n]
 
     def check_arrays(self, values: np.ndarray, valid: np.ndarray, reset: bool = False):
-        """(values, valid) with implausible frames blanked: views of internal buffers, valid until
-        the next call; ``values`` (n, n_channels) float64 and ``valid`` (n, n_bus) bool C-contiguous."""
+        """(values, valid) with implausible frames blanked (views of internal buffers valid until the
+        next call; the inputs themselves when nothing was flagged); ``values`` (n, n_channels)
+        float64 and ``valid`` (n, n_bus) bool, C-contiguous."""
         n = values.shape[0]
         out_v, out_valid, flag = self._buffers(n)
-        plausibility_block(values, valid, bool(reset), self.last, self.scale, self.seen, self.warmup_ticks, self.range,
-                           self._par, self._fit_ptr, self._fit_cols, self._frame_ptr, self._frame_cols, self._r_ptr,
-                           self._r_col, self._r_dat, self._r_sd, self._r_bogie, self.r_mean, self._counts, out_v,
-                           out_valid, flag, self._work)
+        k = plausibility_block(values, valid, bool(reset), self.last, self.scale, self.seen, self.warmup_ticks,
+                               self.range, self._par, self._fit_ptr, self._fit_cols, self._frame_ptr, self._frame_cols,
+                               self._r_ptr, self._r_col, self._r_dat, self._r_sd, self._r_bogie, self.r_mean,
+                               self._counts, out_v, out_valid, flag, self._work)
         self.seen += n
-        return out_v, out_valid
+        return (out_v, out_valid) if k else (values, valid)
 
     def check(self, block):
         """``block`` with the implausible frames' values NaN and valid False (a new TickBlock if
