@@ -133,12 +133,11 @@ def _csr_row(ptr, col, dat, r, x):
 
 
 @njit(cache=True)
-def _csr_ticks(ptr, col, dat, xT, outT, acc, subtract):
-    """outT[r, :] = sum_j dat[j] xT[col[j], :] (or outT[r, :] -= that sum), j in row r, over all
-    ticks at once (the inner loop runs along ticks and vectorises). Per element the sum is
-    taken in j order from 0.0, as :func:`~locomon_edge.kinematics.csr_apply` does per tick,
-    so both give the same bits."""
-    n = xT.shape[1]
+def _csr_ticks(ptr, col, dat, xT, outT, acc, subtract, n):
+    """outT[r, :n] = sum_j dat[j] xT[col[j], :n] (or outT[r, :n] -= that sum), j in row r, over
+    n ticks at once (the inner loop runs along contiguous ticks and vectorises). Per element the
+    sum is taken in j order from 0.0, as :func:`~locomon_edge.kinematics.csr_apply` does per
+    tick, so both give the same bits."""
     for r in range(ptr.shape[0] - 1):
         for t in range(n):
             acc[t] = 0.0
@@ -253,9 +252,6 @@ def core_block(values, valid, reset, hold,
     o_mod = base
     for t0 in range(0, n, CH):
         m_t = min(CH, n - t0)
-        fTv = fT[:, :m_t]
-        qTv = qT[:, :m_t]
-        xTv = xT[:, :m_t]
         # -- NaN hold
         for i in range(m_t):
             t = t0 + i
@@ -272,9 +268,9 @@ def core_block(values, valid, reset, hold,
                 fT[c, i] = v
                 hold[c] = v
         # -- kinematics q = M f, alpha = Q f (the chunk's ticks at once)
-        _csr_ticks(m_ptr, m_col, m_dat, fTv, qTv, acc, False)
+        _csr_ticks(m_ptr, m_col, m_dat, fT, qT, acc, False, m_t)
         if gravity:
-            _csr_ticks(a_ptr, a_col, a_dat, fTv, aT[:, :m_t], acc, False)
+            _csr_ticks(a_ptr, a_col, a_dat, fT, aT, acc, False, m_t)
         # -- chains, tick by tick, vectorised across channels
         for i in range(m_t):
             for r in range(n_q):
@@ -293,7 +289,7 @@ def core_block(values, valid, reset, hold,
                     gT[2 * n_ang + a, i] = g2[a]
         if gravity:
             # x_r -= N_r . slot_k(r)(alpha): the slot offset k * n_ang is folded into g_col
-            _csr_ticks(g_ptr, g_col, g_dat, gT[:, :m_t], xTv, acc, True)
+            _csr_ticks(g_ptr, g_col, g_dat, gT, xT, acc, True, m_t)
         # -- regressors of every module for the chunk
         o = o_mod
         for m in range(n_mod):
