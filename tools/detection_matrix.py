@@ -188,13 +188,14 @@ def fault_limits(settings, kind, prop, quantity=None):
     return (max(lo) if lo else None, min(hi) if hi else None)
 
 
-def run_case(cfg, scn_dict, core_state=None, diag_state=None, offset=0, eval_s=1.0):
-    """Simulate, run core + diagnoser; returns a summary dict (and final states)."""
+def run_case(cfg, scn_dict, core_state=None, diag_state=None, offset=0, eval_s=1.0, commissioning=None):
+    """Simulate, run core + diagnoser; returns a summary dict (and final states). ``commissioning``:
+    apply the installation's record (None: the module's COMMISSIONING)."""
     from locomon_edge.core import MonitoringCore
     from locomon_edge.diagnosis import Diagnoser
 
     t0 = time.perf_counter()
-    if COMMISSIONING:
+    if COMMISSIONING if commissioning is None else commissioning:
         cols, record = simulate(scn_dict, with_record=True)
         cfg = commissioned_config(cfg, record, scn_dict["layout"])
     else:
@@ -383,15 +384,18 @@ def run_layout(layout, full, onset_s, log):
         case = next(s for s in sweep if s["case"] == f"A: {n}")
         tta[n] = min((x["first_alarm_s"] for x in case["rows"] if x["first_alarm_s"] is not None), default=None)
     # --- in service: healthy run, checkpoint, new run with onset
-    first = run_case(cfg, scenario("in-service part 1 (healthy)", 31, layout, dur))
+    # without a commissioning record: the two journeys are simulated on different seeds, i.e. with
+    # different sensor errors, and a core checkpoint belongs to one config (the record is part of it)
+    first = run_case(cfg, scenario("in-service part 1 (healthy)", 31, layout, dur), commissioning=False)
     offset = int(first["duration_s"] * cfg.can.sample_rate_hz)
     second = run_case(cfg, scenario("in-service part 2", 32, layout, onset_s + 90.0,
                                     faults=[("A.yaw_damper.L", {"c": 0.0}, onset_s)]),
-                      core_state=first["_core_state"], diag_state=first["_diag_state"], offset=offset)
+                      core_state=first["_core_state"], diag_state=first["_diag_state"], offset=offset,
+                      commissioning=False)
     hits = [e for e in second["raised"] if "A.yaw_damper.L" in e["components"]]
     tta["one yaw damper failing in service (after checkpoint restore)"] = (
         min(e["t_s"] for e in hits) - onset_s if hits else None)
-    out["in_service"] = {"onset_s": onset_s, "run": public(second),
+    out["in_service"] = {"onset_s": onset_s, "commissioning": False, "run": public(second),
                          "early_alarms": [e for e in second["raised"] if e["t_s"] < onset_s]}
     out["time_to_alarm_s"] = tta
     log(f"  {layout} time to alarm: {tta}")
