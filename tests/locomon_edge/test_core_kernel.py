@@ -96,6 +96,22 @@ def test_fused_checkpoint_continues_in_either_engine(cfg, channels):
         assert_states_close(state(second), state(full))
 
 
+@pytest.mark.parametrize("overrides", [{"estimator.forgetting_factor": 0.9995},  # discounted known terms
+                                       {"estimator.algorithm": "bias_compensated"},
+                                       {"signal_chain.gravity_correction": False}])
+def test_fused_kernel_equals_the_staged_pipeline_in_other_configurations(channels, overrides):
+    cfg = load_config(None, {"sensors.layout": "recommended", "estimator.min_used_s": 1.0, **overrides})
+    vals, valid = disturbed(channels)
+    cores = []
+    for fused in (False, True):
+        core = MonitoringCore(cfg, fused=fused)
+        for blk in stream(vals, valid, [97, 300]):
+            core.step(blk)
+        cores.append(core)
+    assert_states_close(state(cores[0]), state(cores[1]))
+    assert any(m.known_acc.any() for m in cores[1].modules)
+
+
 def test_tracking_estimators_take_the_staged_path():
     cfg = load_config(None, {"sensors.layout": "recommended", "estimator.tracking.enabled": True})
     assert not MonitoringCore(cfg).fused

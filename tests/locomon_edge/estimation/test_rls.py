@@ -277,3 +277,20 @@ def test_tracking_rls_follows_a_change_after_a_restored_checkpoint():
     feed(ctrl, X, Y)
     assert ctrl.n_restarts == 0
     assert np.all(np.isfinite(ctrl.z))
+
+
+def test_an_estimator_in_a_callers_buffer_equals_one_with_its_own():
+    from locomon_edge.estimation.rls import packed_layout
+
+    rng = np.random.default_rng(11)
+    X, Y = rng.normal(size=(700, 5)), rng.normal(size=700)
+    flat = np.full(3 + packed_layout(5)[-1] + 2, 7.0)  # the estimator's slice sits inside a larger array
+    a = RecursiveLeastSquares(5, 0.999, batch_ticks=100, buffer=flat[3:3 + packed_layout(5)[-1]])
+    b = RecursiveLeastSquares(5, 0.999, batch_ticks=100)
+    for s in range(0, 700, 64):
+        a.update(X[s:s + 64], Y[s:s + 64])
+        b.update(X[s:s + 64], Y[s:s + 64])
+    assert np.array_equal(a.theta, b.theta) and np.array_equal(a.covariance(), b.covariance())
+    assert flat[0] == 7.0 and flat[-1] == 7.0  # nothing outside the slice is touched
+    with pytest.raises(ValueError, match="buffer"):
+        RecursiveLeastSquares(5, buffer=np.zeros(10))
