@@ -279,9 +279,10 @@ class Daemon:
     def _reconcile_alarms(self, book) -> int:
         """The outbox is the record of what the depot was told. Alarm events in it that are newer
         than the restored checkpoint (sequence >= the book's next one: raised, updated, cleared
-        between the checkpoint and the cut) are applied to the alarm book, so a fault raised
-        before the cut is not raised again under a new id after it. Raw windows the cut lost
-        are captured again from the samples the restarted daemon sees. Returns events applied."""
+        between the checkpoint and the cut; every event when there is no checkpoint) are applied
+        to the alarm book, so a fault raised before the cut is not raised again under a new id
+        after it. A resumed replay captures again the raw windows the cut lost (from the samples
+        after the checkpoint). Returns the number of events applied."""
         from ..diagnosis.alarms import Alarm
 
         n0 = book.next_sequence
@@ -301,23 +302,27 @@ class Daemon:
                 book.alarms[alarm.id] = alarm
                 book.next_sequence = max(book.next_sequence, seq + 1)
                 applied += 1
-                if ev.get("event") == "raised" and self.outbox.read_raw_window(int(rec["seq"])) is None:
+                if ev.get("event") == "raised" and self._resume_after is not None:
                     d = self.shell.daemon
-                    trig = int(alarm.last_seen.sample_index)
-                    first = trig - int(d.raw_pre_trigger_s * self.rate)
-                    self._pending_raw.append((int(rec["seq"]), first, first + int(d.raw_window_s * self.rate) - 1))
+                    first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
+                    last = first + int(d.raw_window_s * self.rate) - 1
+                    if last > self._resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
+                        self._pending_raw.append((int(rec["seq"]), first, last))
             if not page["more"]:
                 break
             frm = page["next"]
         if applied:
-            log.info("%d alarm events newer than the checkpoint applied from the outbox", applied)
+            log.info("%d alarm events newer than the %s applied from the outbox", applied,
+                     "checkpoint" if self.restore_info.get("restored") else "(missing) checkpoint")
         return applied
 
     def _resume_alarm_numbering(self) -> None:
         """Alarm ids and event sequence numbers never repeat on a vehicle: after a power cut the
-        checkpoint may predate the last alarms (or be missing), but the outbox has them."""
+        checkpoint may predate the last alarms (or be missing), but the outbox has them. Unless
+        the start is ``--fresh`` (a deliberate new start), the alarm book also takes the state
+        of the alarms the outbox knows (:meth:`_reconcile_alarms`)."""
         book = getattr(self.processing.diagnoser, "book", None)
-        if book is not None and self.restore_info.get("restored"):
+        if book is not None and self.restore_info.get("reason") != "--fresh":
             self._reconcile_alarms(book)
         last = self.outbox.last_payload("alarm")
         if book is None or not last:

@@ -95,6 +95,7 @@ def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(conf
             d.outbox.append("alarm", "alarms/events", d.envelope("alarm_event", event=ev.to_dict()), 0)
         d.outbox.flush()
         d.restore_info = {"restored": True}
+        d._resume_after = 4000  # a resumed replay: the window of the alarm at 5000 can be captured again
         d._resume_alarm_numbering()
     finally:
         d.outbox.close()
@@ -102,15 +103,29 @@ def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(conf
     assert book.alarms[new.alarm.id].severity == "critical"  # the newest event's state
     assert book.next_sequence == upd.sequence + 1
     assert [p[0] for p in d._pending_raw] == [2]  # outbox seq of the raised event lost its raw window
-    # without a restored checkpoint (e.g. --fresh) only the numbering moves on
-    d2 = Daemon(config, shell, Options())
+    # a deliberate fresh start (--fresh): only the numbering moves on
+    d2 = Daemon(config, shell, Options(fresh=True))
     d2._build()
+    d2.restore_info = {"restored": False, "reason": "--fresh"}
     d2.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
     try:
         d2._resume_alarm_numbering()
     finally:
         d2.outbox.close()
     assert not d2.processing.diagnoser.book.alarms and d2.processing.diagnoser.book.next_sequence == upd.sequence + 1
+    # a power cut before the first checkpoint: the book takes every alarm the outbox knows
+    d3 = Daemon(config, shell, Options())
+    d3._build()
+    d3.restore_info = {"restored": False, "reason": "no checkpoint"}
+    d3.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
+    try:
+        d3._resume_alarm_numbering()
+    finally:
+        d3.outbox.close()
+    b3 = d3.processing.diagnoser.book
+    assert set(b3.alarms) == {old.alarm.id, new.alarm.id} and b3.next_sequence == upd.sequence + 1
+    assert b3.alarms[old.alarm.id].severity == "maintenance" and b3.alarms[new.alarm.id].severity == "critical"
+    assert d3._pending_raw == []  # not a resumed replay: the lost window's samples are gone
 
 
 @pytest.fixture(scope="module")
