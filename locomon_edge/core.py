@@ -24,6 +24,7 @@ the model's own error, because both paths see the same filter H.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,20 @@ from .records import ParameterEstimate
 from .ticks import TickBlock
 
 STATE_VERSION = 1
+_ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(ParameterEstimate))
+# estimates() builds ~80 records a call; a frozen dataclass's __init__ sets each field through
+# object.__setattr__ (~1.7 us a record). A plain record (no __slots__, no __post_init__) is
+# equally made by filling its __dict__, as copy and pickle do (tested equal to the constructor's).
+_FAST_RECORDS = not hasattr(ParameterEstimate, "__slots__") and not hasattr(ParameterEstimate, "__post_init__")
+
+
+def _estimate(values: tuple) -> ParameterEstimate:
+    """ParameterEstimate(*values), values in field order."""
+    if not _FAST_RECORDS:
+        return ParameterEstimate(*values)
+    e = object.__new__(ParameterEstimate)
+    e.__dict__.update(zip(_ESTIMATE_FIELDS, values))
+    return e
 SHORT_GAP_S = 0.003  # invalid stretches up to this long are gated themselves, without gap_settle_s after
 
 
@@ -624,11 +639,11 @@ class MonitoringCore:
         W = np.zeros((len(combos), n))
         for i, c in enumerate(combos):
             W[i] = c.weights
-        rows = [(p.name, p.quantity, m.elements[j], p.unit, bool(m.ident.identifiable[j]), float(m.reference[j]))
-                for j, p in enumerate(m.spec.parameters)]
+        rows = [(p.name, p.quantity, m.elements[j], p.unit, bool(m.ident.identifiable[j]), float(m.reference[j]),
+                 f"{m.key}.{p.name}") for j, p in enumerate(m.spec.parameters)]
         rows += [(c.name, c.quantity, tuple(dict.fromkeys(e for j in c.members for e in m.elements[j])),
-                  m.spec.parameters[c.members[0]].unit, bool(c.identifiable), float(c.weights @ m.reference))
-                 for c in combos]
+                  m.spec.parameters[c.members[0]].unit, bool(c.identifiable), float(c.weights @ m.reference),
+                  f"{m.key}.{c.name}") for c in combos]
         m._layout = (W, rows)
         return m._layout
 
@@ -641,8 +656,8 @@ class MonitoringCore:
         in the same order, as the one-estimate-at-a-time form this replaces)."""
         out = []
         sols = self._solutions()
-        PE = ParameterEstimate
         get = self.baseline.get
+        si = self.sample_index
         for m in self.modules:
             theta, cov_n, P_n = sols[m.key]
             W, rows = self._estimate_layout(m)
@@ -663,10 +678,10 @@ class MonitoringCore:
                     ress.append(float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0)
             used = m.rls.n_updates >= self.min_used_ticks
             frozen = bool(m.frozen)
-            key = m.key
-            for (name, quantity, els, unit, ident, ref), v, sd, r in zip(rows, vals, stds, ress):
-                out.append(PE(m.bogie, m.spec.name, name, quantity, els, v, sd, get(f"{key}.{name}", ref), unit, ident,
-                              bool(used and ident and r < 0.5), self.sample_index, frozen))
+            bogie, module = m.bogie, m.spec.name
+            for (name, quantity, els, unit, ident, ref, key), v, sd, r in zip(rows, vals, stds, ress):
+                out.append(_estimate((bogie, module, name, quantity, els, v, sd, get(key, ref), unit, ident,
+                                      bool(used and ident and r < 0.5), si, frozen)))
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:

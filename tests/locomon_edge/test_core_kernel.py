@@ -115,3 +115,20 @@ def test_fused_kernel_equals_the_staged_pipeline_in_other_configurations(channel
 def test_tracking_estimators_take_the_staged_path():
     cfg = load_config(None, {"sensors.layout": "recommended", "estimator.tracking.enabled": True})
     assert not MonitoringCore(cfg).fused
+
+
+def test_estimate_records_are_ordinary_frozen_records(cfg, channels):
+    import dataclasses
+
+    from locomon_edge.records import ParameterEstimate
+
+    core = MonitoringCore(cfg)
+    for blk in stream(channels[:3000], np.ones((3000, 2), bool), [500]):
+        core.step(blk)
+    est = core.estimates()
+    assert len(est) > 60
+    for e in est:
+        made = ParameterEstimate(**{f.name: getattr(e, f.name) for f in dataclasses.fields(e)})
+        assert type(e) is ParameterEstimate and e == made and hash(e) == hash(made) and repr(e) == repr(made)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        est[0].estimate = 1.0
