@@ -147,3 +147,77 @@ def test_sigkill_at_random_moments_then_restart_matches_an_uninterrupted_run(fau
     assert rep.estimates_compared >= 50
     assert rep.worst_diff_pct_of_nominal <= 1.0, rep.problems
     assert rep.ok, rep.problems
+
+
+OUTBOX_WRITER = """
+import sys, numpy as np
+from locomon_edge.config import load_config
+from locomon_edge.shell.outbox import Outbox
+ob = Outbox(sys.argv[1], load_config().shell.outbox)
+big = "x" * 20000
+k = 0
+while True:
+    for _ in range(20):
+        k += 1
+        seq = ob.append("snapshot" if k % 3 else "alarm", "estimates", {"k": k, "pad": big}, k)
+        if k % 7 == 0:
+            ob.add_raw_window(seq, k, {"k": k}, {"counts": np.full((2000, 8), k % 30000, np.int16)})
+    ob.flush()
+    print(seq, flush=True)  # every record up to seq is on disk
+"""
+
+
+@pytest.mark.slow
+def test_outbox_survives_sigkill_mid_write_in_many_trials(tmp_path):
+    """SIGKILL a process appending records and raw windows to the outbox at random moments (many
+    trials on the same file): it always opens, passes integrity_check, holds every record that was
+    on disk before the cut, its records and raw windows are whole, and no sequence number is
+    reused after a restart."""
+    import random
+    import signal
+    import sqlite3
+    import subprocess
+    import sys
+
+    rng = random.Random(8)
+    db = tmp_path / "outbox.sqlite"
+    durable_all: set[int] = set()
+    before: set[int] = set()
+    prev_max = 0
+    for trial in range(10):
+        proc = subprocess.Popen([sys.executable, "-c", OUTBOX_WRITER, str(db)], stdout=subprocess.PIPE, text=True)
+        durable = 0
+        try:
+            t_end = time.monotonic() + 1.0 + rng.random()
+            while time.monotonic() < t_end:
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                durable = int(line)
+        finally:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+            proc.stdout.close()
+        con = sqlite3.connect(db, timeout=30)
+        try:
+            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok", trial
+            rows = con.execute("SELECT seq, payload FROM records ORDER BY seq").fetchall()
+            raws = con.execute("SELECT alarm_seq, data FROM raw_windows").fetchall()
+        finally:
+            con.close()
+        seqs = [s for s, _ in rows]
+        assert len(seqs) == len(set(seqs))
+        added = set(seqs) - before
+        assert before <= set(seqs), trial  # nothing on disk before this trial was lost
+        assert added and min(added) > prev_max, trial  # new records, numbered after every old one
+        assert durable == 0 or durable in seqs, (trial, durable)  # what was flushed is there
+        assert durable_all <= set(seqs)
+        assert all(json.loads(p)["seq"] == s for s, p in rows)  # every record whole
+        for _, data in raws:
+            import io
+
+            with np.load(io.BytesIO(bytes(data))) as z:
+                assert z["counts"].shape == (2000, 8)
+        prev_max, before = max(seqs), set(seqs)
+        durable_all |= {s for s in seqs if s <= durable}
+    assert len(durable_all) > 100
