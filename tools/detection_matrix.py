@@ -338,7 +338,8 @@ def run_layout(layout, full, onset_s, log):
     out = {"layout": layout}
     # --- fault-free
     if full:
-        specs = [(80 + 10 * (i % 5), 4 + (i % 2), i % 5 == 4) for i in range(20)]
+        # 80, 90, 100, 110 and 120 km/h on track classes 4 and 5; every fourth run the curvy route
+        specs = [(80 + 10 * (i % 5), 4 + (i % 2), i % 4 == 3) for i in range(20)]
     else:
         specs = [(80, 4, False), (120, 5, False), (100, 5, True)]
     ff = []
