@@ -237,8 +237,6 @@ def run_trials(recording: Path, workdir: Path, kills: int = 3, seed: int = 1, sp
                  "every outbox record at the depot", period_s=0.2, procs=(back, col, r))
         back.stop()
         cut_alarms = outbox_alarm_events(outbox)
-        if cut_alarms[len(ref_alarms):] or len(cut_alarms) < len(ref_alarms):
-            pass  # reported through the comparison below
         depot = query(db, "SELECT seq, alarm_id, event, severity, condition FROM alarm_events ORDER BY seq")
         rep.alarm_events_depot = len(depot)
         rep.alarm_events_uninterrupted = len(ref_alarms)
