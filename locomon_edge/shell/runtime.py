@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
+import gc
 import json
 import logging
 import os
@@ -90,32 +91,49 @@ def implausible_frames(core) -> dict:
 
 
 class RawRing:
-    """The last ``ticks`` samples of every channel by sample index, for alarm raw windows, kept as
-    the frames' int16 counts (lossless: a value is counts x scale; -32768 = not available): a
-    quarter of float64, and a window is handed to the outbox without float temporaries (four
-    windows captured at once used to lift the peak RSS by ~40 MiB)."""
+    """The last ``ticks`` samples of every channel by sample index, for alarm raw windows.
+
+    Kept as float32 (exact for int16 counts x scale) and written with slice copies, so a 10-tick
+    block costs two array assignments on the 1 kHz path; a window comes out as the frames' int16
+    counts (-32768 = not available), converted in chunks of ``CHUNK`` rows so no float64 copy of a
+    whole window is made (four windows captured at once used to lift the peak RSS by ~40 MiB)."""
+
+    CHUNK = 2048
 
     def __init__(self, n_channels: int, ticks: int, scale: np.ndarray | None = None):
-        self.counts = np.full((ticks, n_channels), -32768, np.int16)
+        self.values = np.full((ticks, n_channels), np.nan, np.float32)
         self.index = np.full(ticks, -1, np.int64)
         self.scale = np.ones(n_channels) if scale is None else np.asarray(scale, np.float64)
         self.n = ticks
 
     def add(self, block: TickBlock) -> None:
         idx = block.sample_index[-self.n :]
-        slots = idx % self.n
-        v = block.values[-self.n :] / self.scale
-        ok = np.isfinite(v)
-        c = np.rint(np.where(ok, v, 0.0))
-        self.counts[slots] = np.where(ok, np.clip(c, -32767, 32767), -32768).astype(np.int16)
-        self.index[slots] = idx
+        vals = block.values[-self.n :]
+        k = len(idx)
+        if k == 0:
+            return
+        s = int(idx[0]) % self.n
+        if int(idx[-1]) - int(idx[0]) == k - 1 and s + k <= self.n:  # contiguous, no wrap: slices
+            self.values[s : s + k] = vals
+            self.index[s : s + k] = idx
+        else:
+            slots = idx % self.n
+            self.values[slots] = vals
+            self.index[slots] = idx
 
     def window(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """(sample_index, counts) of the samples of [first, last] still in the ring."""
+        """(sample_index, int16 counts) of the samples of [first, last] still in the ring."""
         want = np.arange(first, last + 1)
         slots = want % self.n
         ok = self.index[slots] == want
-        return want[ok], self.counts[slots[ok]]
+        slots = slots[ok]
+        counts = np.empty((len(slots), self.values.shape[1]), np.int16)
+        for a in range(0, len(slots), self.CHUNK):
+            v = self.values[slots[a : a + self.CHUNK]] / self.scale
+            fin = np.isfinite(v)
+            counts[a : a + self.CHUNK] = np.where(fin, np.clip(np.rint(np.where(fin, v, 0.0)), -32767, 32767),
+                                                  -32768)
+        return want[ok], counts
 
 
 class Daemon:
@@ -651,6 +669,8 @@ class Daemon:
         self._build()
         warm = self._warm_up()
         log.info("kernels ready in %.2f s", warm)
+        gc.collect()
+        gc.freeze()  # numba's ~100k start-up objects out of the collector: no 50-ms gen-2 passes on the 1 kHz path
         self._restore()
         d, z = self.shell.daemon, self.shell.zenoh
         d.state_dir.mkdir(parents=True, exist_ok=True)

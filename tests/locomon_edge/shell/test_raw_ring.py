@@ -31,3 +31,23 @@ def test_ring_returns_the_counts_of_the_window_still_held():
     ring2.add(TickBlock(np.arange(250, dtype=np.int64), values, np.ones((250, 2), bool), np.zeros((250, 2), np.uint8), True))
     idx, got = ring2.window(0, 249)
     np.testing.assert_array_equal(got, counts)  # incl. the -32768 (NaN) entries
+
+
+def test_ring_wraps_inside_a_block_and_keeps_gaps_out():
+    scale = np.full(3, 0.01)
+    ring = RawRing(3, 95, scale)  # 10-tick blocks wrap inside a block every 95 ticks
+    counts = (np.arange(400 * 3).reshape(400, 3) % 30000).astype(np.int16)
+    values = counts * scale
+    for a in list(range(0, 200, 10)) + list(range(210, 400, 10)):  # ticks 200..209 never arrive
+        ring.add(TickBlock(np.arange(a, a + 10, dtype=np.int64), values[a : a + 10], np.ones((10, 2), bool),
+                           np.zeros((10, 2), np.uint8), False))
+    idx, got = ring.window(300, 399)
+    np.testing.assert_array_equal(idx, np.arange(305, 400))
+    np.testing.assert_array_equal(got, counts[305:400])
+    ring2 = RawRing(3, 400, scale)
+    for a in list(range(0, 200, 10)) + list(range(210, 400, 10)):
+        ring2.add(TickBlock(np.arange(a, a + 10, dtype=np.int64), values[a : a + 10], np.ones((10, 2), bool),
+                            np.zeros((10, 2), np.uint8), False))
+    idx, got = ring2.window(190, 219)
+    np.testing.assert_array_equal(idx, np.r_[190:200, 210:220])
+    np.testing.assert_array_equal(got, counts[np.r_[190:200, 210:220]])
