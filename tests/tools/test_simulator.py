@@ -401,7 +401,7 @@ def test_cli_writes_every_output(tmp_path):
                         str(root / "config" / "scenarios" / "paper-fault-case.yaml"), "--out", str(out),
                         "--duration-s", "0.5", "--log", "--no-progress"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    for name in ("recording.blf", "recording.log", "channels.npz", "truth.npz", "truth.json"):
+    for name in ("recording.blf", "recording.log", "channels.npz", "truth.npz", "truth.json", "commissioning.yaml"):
         assert (out / name).stat().st_size > 0, name
     doc = json.loads((out / "truth.json").read_text())
     assert doc["samples"] == 500 and doc["leading_bogie"] == "A" and doc["layout"] == "paper"
