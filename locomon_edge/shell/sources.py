@@ -4,7 +4,11 @@ Both hand :class:`~locomon_edge.canlog.FrameBatch` es to the same ``handler(batc
 on the loop thread, so live and replay share one path after this module.
 
 SocketCAN: python-can opens each bus (CAN FD, error frames on) and the loop's ``add_reader`` on
-its socket drains the kernel queue without a thread. Frames are read straight from the raw
+its socket drains the kernel queue without a thread. Reads are coalesced: a readable socket is
+read at the next point of a ``coalesce_s`` (5 ms) grid of loop time shared by both buses, so the
+loop wakes at most 200 times a second for both (it woke for every frame, 2000 a second at 1 kHz,
+and on this VM a wake-up with the frame path costs several hundred us of CPU); a frame waits at
+most ``coalesce_s`` in the socket, less than the 10 ms block it completes. Frames are read straight from the raw
 socket into one buffer and parsed as ``struct canfd_frame`` with numpy, because building a
 python-can Message per frame costs 70-110 us on a small ARM board. A bus whose socket errors
 (interface down) or that stays silent for ``bus_timeout`` is closed and reopened by
@@ -17,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import logging
+import math
 import socket
 import time
 from pathlib import Path
@@ -65,8 +70,11 @@ def parse_raw_frames(buf: np.ndarray, sizes: np.ndarray, t: float, bus: int) -> 
 class SocketCanSource:
     """One bogie's bus. ``handler(batch, expected_bogie)`` is called on the loop thread."""
 
-    def __init__(self, iface: str, bogie_index: int, handler, max_per_read: int = 512, timeout_s: float = 2.0):
+    def __init__(self, iface: str, bogie_index: int, handler, max_per_read: int = 512, timeout_s: float = 2.0,
+                 coalesce_s: float = 0.005):
         self.iface = iface
+        self.coalesce_s = float(coalesce_s)  # 0: read as soon as readable
+        self._drain_handle: asyncio.TimerHandle | None = None
         self.bogie_index = bogie_index
         self.bus_no = bus_number(iface)
         self.handler = handler
@@ -126,6 +134,9 @@ class SocketCanSource:
         return True
 
     def close(self) -> None:
+        if self._drain_handle is not None:
+            self._drain_handle.cancel()
+            self._drain_handle = None
         if self.sock is not None and self.loop is not None:
             try:
                 self.loop.remove_reader(self.sock.fileno())
@@ -141,7 +152,30 @@ class SocketCanSource:
             self.state = "closed"
 
     def _on_readable(self) -> None:
+        if self.coalesce_s <= 0 or self.sock is None or self.loop is None:
+            self._drain()
+            return
+        if self._drain_handle is not None:
+            return
+        # let the frames gather until the next grid point (both buses share it: one wake-up)
+        try:
+            self.loop.remove_reader(self.sock.fileno())
+        except (ValueError, OSError):
+            pass
+        now = self.loop.time()
+        due = (math.floor(now / self.coalesce_s) + 1) * self.coalesce_s
+        self._drain_handle = self.loop.call_at(due, self._coalesced_drain)
+
+    def _coalesced_drain(self) -> None:
+        self._drain_handle = None
+        if self.sock is None:
+            return
         self._drain()
+        if self.sock is not None:  # not closed by a read error: wait for the next frames
+            try:
+                self.loop.add_reader(self.sock.fileno(), self._on_readable)
+            except (ValueError, OSError):
+                pass
 
     def _drain(self) -> int:
         """Read every queued frame (at most max_per_read at a time) and hand them over; returns
@@ -224,6 +258,8 @@ class SocketCanSource:
         and is re-armed; otherwise the bus is reported ``silent`` and, one more timeout later,
         closed and reopened, then retried with a backoff (up to 10 s) until frames return."""
         now = time.monotonic()
+        if self._drain_handle is not None:
+            return  # frames arrived and their read is due within coalesce_s: not a hung reader
         if self.state == "open" and now - self.last_frame > self.timeout_s:
             if self._drain() > 0:
                 self.rearms += 1

@@ -188,3 +188,62 @@ def test_replay_at_max_speed_and_a_missing_file(tmp_path):
     assert src.done and src.frames == len(read_frames(log)) == sum(len(b) for _, b, _ in calls)
     with pytest.raises(InputError):
         _replay(tmp_path / "missing.blf", 1.0)
+
+
+def test_reads_are_coalesced_on_a_shared_grid_of_loop_time():
+    """Frames arriving 1 ms apart on two buses are read at the points of one 5 ms grid of loop
+    time (a few reads, both buses in the same loop iteration), not one wake-up per frame; with
+    coalesce_s=0 every frame is read on its own. check() does not take a pending coalesced read
+    for a hung reader."""
+    import asyncio
+    import socket
+    import time
+
+    def run(coalesce_s):
+        calls = []
+        pairs = [socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM) for _ in range(2)]
+        srcs = []
+        for i, (a, _) in enumerate(pairs):
+            a.setblocking(False)
+            src = SocketCanSource(f"vcan{i}", i, handler=None, coalesce_s=coalesce_s, timeout_s=0.05)
+            src.handler = lambda batch, bogie, src=src: calls.append((src.loop.time(), bogie, len(batch)))
+            srcs.append(src)
+
+        async def scenario():
+            loop = asyncio.get_running_loop()
+            for src, (a, _) in zip(srcs, pairs):
+                src.loop, src.sock, src.state = loop, a, "open"
+                loop.add_reader(a.fileno(), src._on_readable)
+            for k in range(20):
+                for _, b in pairs:
+                    b.send(raw(0x110, bytes([k]) * 64))
+                if k == 10 and coalesce_s:
+                    assert any(s._drain_handle is not None for s in srcs)
+                    srcs[0].last_frame = time.monotonic() - 1.0
+                    srcs[0].check()
+                    assert srcs[0].rearms == 0 and srcs[0].state == "open"
+                await asyncio.sleep(0.001)
+            for _ in range(50):
+                await asyncio.sleep(0.01)
+                if sum(n for _, _, n in calls) == 40:
+                    break
+            for src in srcs:
+                src.close()
+
+        asyncio.run(scenario())
+        for a, b in pairs:
+            a.close()
+            b.close()
+        return calls
+
+    calls = run(0.005)
+    assert sum(n for _, _, n in calls) == 40 and sum(n for _, bg, n in calls if bg == 1) == 20
+    # every read is on the grid (loop.call_at fires at or just after its point)
+    assert all((t % 0.005) < 0.004 or (t % 0.005) > 0.0049 for t, _, _ in calls), calls
+    reads_per_bus = len(calls) / 2
+    eager = run(0.0)
+    assert sum(n for _, _, n in eager) == 40
+    assert reads_per_bus < 0.6 * (len(eager) / 2), (len(calls), len(eager))
+    t0 = [t for t, bg, _ in calls if bg == 0]
+    t1 = [t for t, bg, _ in calls if bg == 1]
+    assert len(t0) == len(t1) and all(abs(x - y) < 0.001 for x, y in zip(t0, t1))  # one wake for both buses
