@@ -252,6 +252,8 @@ def summarise(results: dict) -> tuple[str, dict]:
                 if ok is not None:
                     counts[k][0 if ok else 1] += 1
             row["pass"] = verdict
+            row["std"] = {k: reps[k].get(key, {}).get("std") for k in keys + ["truth"]}
+            row["std_systematic"] = {k: v.get(f"{b}.{m}.{name}") for k, v in case.get("systematic", {}).items()}
             rows.append(row)
             true_s = "—" if e.get("true") is None else f"{e['true']:.4g}"
             bnd = "—" if bound is None else f"±{bound:g}"
