@@ -17,6 +17,12 @@ for bridged/invalid ticks, for the chain's settling time after a (re)start and f
 Parameters are estimated relative to their reference (column j scaled by theta_ref_j), which
 keeps the RLS well conditioned across 1e4 N s/m dampers and 3e7 N/m bushings.
 
+The channel path runs as one jitted call per block (:mod:`locomon_edge.core_kernel`: every RLS
+is a view into one packed array); ``fused=False`` keeps the staged form above, stage by stage,
+as its twin (same state layout, so checkpoints move between the two). Frame plausibility
+(:mod:`locomon_edge.plausibility`, ``core.plausibility.counts``: implausible frames by reason)
+runs first.
+
 ``source="motions"`` drives the same modules from true relative motions instead of channels
 (the simulator's ground truth, :meth:`step_motions`): the sensor chain's error separates from
 the model's own error, because both paths see the same filter H.
