@@ -119,28 +119,31 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     ralpha = par[P_RALPHA]
     n_res = r_ptr.shape[0] - 1
     any_block = False
+    inf = np.inf
     for t in range(n):
-        for c in range(n_ch):  # |change| from the previous tick (NaN where either is unknown)
-            prev = last[c] if t == 0 else v[t - 1, c]
-            dcur[c] = abs(v[t, c] - prev)
+        # |change| from the previous tick (NaN where either is unknown)
+        if t == 0:
+            for c in range(n_ch):
+                dcur[c] = abs(v[0, c] - last[c])
+        else:
+            for c in range(n_ch):
+                dcur[c] = abs(v[t, c] - v[t - 1, c])
         any_flag = False
         for b in range(n_bus):
             nk = 0
             nbig = 0
             nv = 0
             nat = 0
-            for j in range(fit_ptr[b], fit_ptr[b + 1]):
+            for j in range(fit_ptr[b], fit_ptr[b + 1]):  # branch-free counts (they vectorise)
                 c = fit_cols[j]
-                x = v[t, c]
+                ax = abs(v[t, c])
                 d = dcur[c]
-                if math.isfinite(d) and lim[c] != np.inf:
-                    nk += 1
-                    if d > lim[c]:
-                        nbig += 1
-                if math.isfinite(x):
-                    nv += 1
-                if abs(x) >= 0.99 * rng[c]:  # False for NaN, True for inf (numpy's comparison)
-                    nat += 1
+                lc = lim[c]
+                known = (d < inf) & (lc < inf)  # both finite (NaN compares False)
+                nk += known
+                nbig += known & (d > lc)
+                nv += ax < inf
+                nat += ax >= 0.99 * rng[c]  # False for NaN, True for inf (numpy's comparison)
             fl = 0
             if nk >= 2 and nbig >= minfrac * max(nk, 1):
                 fl |= 1
@@ -181,9 +184,9 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
         else:  # learn the typical change from ticks accepted for every bogie
             for c in range(n_ch):
                 d = dcur[c]
-                if math.isfinite(d):
-                    ssum[c] += d
-                    cnt[c] += 1
+                fin = d < inf
+                ssum[c] += d if fin else 0.0
+                cnt[c] += fin
     tau = par[P_TAU]
     for c in range(n_ch):
         if cnt[c] > 0:
