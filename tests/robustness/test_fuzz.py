@@ -4,6 +4,8 @@ counted and caught. The full million-frame run is ``python tools/fuzz_frames.py`
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -59,7 +61,7 @@ def test_crc_kinds_really_fail_the_crc(config, fault_free_frames, ids):
 def test_implausible_frames_are_counted_and_raise_no_suspension_alarm(kind, config, fault_free_frames, clean_run, ids):
     fids, bus_of, n_ch = ids
     n = int(0.01 * len(fault_free_frames))  # 1 % of the frames
-    rng = np.random.default_rng(hash(kind) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(kind.encode()))  # hash(str) changes with every process
     res = F.run_chain(config, F.replace_frames(fault_free_frames, kind, n, rng, fids, bus_of, n_ch))
     h, h0 = res.health, clean_run.health
     caught = res.processing.core.plausibility.health()
@@ -67,7 +69,10 @@ def test_implausible_frames_are_counted_and_raise_no_suspension_alarm(kind, conf
         assert h["duplicates"] - h0["duplicates"] == n
     elif kind == "counter_jump":
         got = sum(h[k] - h0[k] for k in ("duplicates", "late", "counter_jumps", "out_of_order"))
-        assert got == n and h["ticks_out"] == h0["ticks_out"]
+        # every injected frame is counted; now and then (1 seed in 12 on 20 s) a random counter lands
+        # just ahead of the head, is confirmed by its follower and accepted, and the real frames it
+        # overtook count as out of order: with a valid CRC the two cannot be told apart
+        assert n <= got <= n + 5 and h["ticks_out"] == h0["ticks_out"], (got, n)
     elif kind == "concentrator_fault":
         assert sum(b["frames_faulted"] for b in h["bogies"].values()) == n
     elif kind == "absurd":
