@@ -129,6 +129,11 @@ def test_depot_catches_up_from_sequence_zero(tmp_path):
         s = zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{port}"]))
         health = []
         sub = s.declare_subscriber("locomon/*/health", lambda smp: health.append(json.loads(smp.payload.to_bytes())))
+        # a query sent before the session's route to the daemon exists gets no reply: wait for the link
+        deadline = time.monotonic() + 20.0
+        while not health and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert health, "no health heartbeat from the daemon within 20 s"
         records, frm, pages = [], 0, 0
         while True:
             replies = list(s.get(f"locomon/loco-0001/outbox?from={frm}", timeout=10))
