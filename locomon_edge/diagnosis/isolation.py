@@ -226,6 +226,17 @@ def isolate(
     idx = {x: i for i, x in enumerate(fam.elements)}
     n_el = len(fam.elements)
     all_rows = _prediction_rows(fam, nominals, idx)
+    if len(fam.estimates) == 1:
+        # one estimate (most families): every hypothesis fits it exactly, the whole family is named
+        # (the same arithmetic as fit() below on one row)
+        e = fam.estimates[0]
+        ref = references.get(estimate_key(e), e.reference) if references else e.reference
+        if not (math.isfinite(e.estimate) and math.isfinite(e.std) and e.std > 0 and math.isfinite(ref)):
+            return None
+        wj, dj, pj = 1.0 / e.std**2, e.estimate - ref, sum(all_rows[0])
+        spp = wj * pj * pj
+        a, sa = (0.0, math.inf) if spp <= 0 else (max((wj * pj * dj) / spp, -1.0), 1.0 / math.sqrt(spp))
+        return Isolation(fam.elements, 1.0 + a, sa, wj * dj * dj, 0.0, 0.0, fam.elements, False)
     rows: list[list[float]] = []
     d: list[float] = []
     w: list[float] = []
