@@ -285,8 +285,9 @@ diagnosis:
     # Motor-link damping: only a failed damper raises an alarm. Around 110 km/h the 16.9 Hz frame-bounce /
     # motor-nose mode reaches the three axles with a phase step of 2 pi + pi/3 (2.1 m axle pitch), where the
     # three link velocities are nearly dependent (V1 - V2 + V3 ~ 0; the Cmz estimates correlate -0.85/+0.75):
-    # the 1 % accelerometer scale factors then bias single Cmz by up to -0.6 (training seeds 1-19 at 80-120 km/h:
-    # healthy 0.39-1.51, failed -0.21..0.28). README "Weak estimates".
+    # the 1 % accelerometer scale factors then bias single Cmz by up to -0.6 without a commissioning record
+    # (training seeds 1-7 at 80-120 km/h and 8-19 at 110 km/h: healthy 0.39-1.51; failed -0.21..0.28;
+    # with the record healthy >= 0.74). README "Weak estimates".
     motor_link_vertical_damping:
       damping:
         - {name: failed, below: 0.40, severity: maintenance,
