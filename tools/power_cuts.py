@@ -124,6 +124,8 @@ class Report:
     estimates_compared: int = 0
     worst_diff_pct_of_nominal: float = float("nan")
     worst_estimate: str = ""
+    zero_nominal_compared: int = 0  # difference combinations (nominal 0): no % of nominal, absolute
+    zero_nominal_max_abs_diff: float = 0.0
     alarm_events_uninterrupted: int = 0
     alarm_events_depot: int = 0
     alarm_events_match: bool = False
@@ -252,6 +254,11 @@ def run_trials(recording: Path, workdir: Path, kills: int = 3, seed: int = 1, sp
     worst, worst_key, n = 0.0, "", 0
     for key, (est_u, nominal) in ref_est.items():
         est_k = cut_est.get(key, (np.nan, nominal))[0]
+        if np.isfinite(est_u) and not nominal:
+            rep.zero_nominal_compared += 1
+            d = abs(est_k - est_u) if np.isfinite(est_k) else np.inf
+            rep.zero_nominal_max_abs_diff = max(rep.zero_nominal_max_abs_diff, float(d))
+            continue
         if not (np.isfinite(est_u) and nominal):
             continue
         n += 1
@@ -290,7 +297,8 @@ def main(argv=None) -> int:
         reports.append(asdict(rep))
         print(f"round {i} (seed {rep.seed}): {rep.kills} cuts at {rep.kill_sample_s} s; restored samples "
               f"{rep.restored_sample_index}; worst estimate difference {rep.worst_diff_pct_of_nominal:.3g} % of "
-              f"nominal ({rep.worst_estimate}, {rep.estimates_compared} compared); alarm events depot "
+              f"nominal ({rep.worst_estimate}, {rep.estimates_compared} compared; {rep.zero_nominal_compared} with nominal 0: "
+              f"max |difference| {rep.zero_nominal_max_abs_diff:.3g}); alarm events depot "
               f"{rep.alarm_events_depot} vs uninterrupted {rep.alarm_events_uninterrupted}, match "
               f"{rep.alarm_events_match}, duplicates {rep.depot_duplicates}; {rep.wall_s} s; "
               f"{'OK' if rep.ok else 'FAILED: ' + '; '.join(rep.problems)}", flush=True)

@@ -145,6 +145,7 @@ def test_sigkill_at_random_moments_then_restart_matches_an_uninterrupted_run(fau
     assert rep.alarm_events_uninterrupted >= 4  # the paper faults' alarms: a real comparison
     assert rep.alarm_events_match and rep.depot_duplicates == 0, rep.problems  # none lost, none twice
     assert rep.estimates_compared >= 50
+    assert rep.zero_nominal_compared >= 1 and np.isfinite(rep.zero_nominal_max_abs_diff)  # compared too
     assert rep.worst_diff_pct_of_nominal <= 1.0, rep.problems
     assert rep.ok, rep.problems
 
