@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import copy
 import ctypes
 import ctypes.util
 import gc
@@ -160,6 +161,7 @@ class Daemon:
         self._pending_raw: list[tuple[int, int, int]] = []  # (alarm seq, first, last sample)
         self._last_active_json = None
         self.first_estimate_published_at = None
+        self._first_key: str | None = None
         # continuing after a restart (see _plan_continuation): the replay of the checkpoint's own
         # recording drops the ticks up to its sample index; live frames get an index offset
         self._replay_id = None
@@ -188,7 +190,11 @@ class Daemon:
         t0 = time.perf_counter()
         self.assembler.warm_up()
         factory = self.opts.core_factory
-        probe = Processing(self.cfg, core=factory(self.cfg) if factory is not None else None)
+        if factory is not None:
+            probe = Processing(self.cfg, core=factory(self.cfg))
+        else:  # a deep copy of the fresh chain (40 ms) instead of building a second one (0.3 s); the
+            # kernels are module-level, so the copy warms the ones the real chain calls
+            probe = copy.deepcopy(self.processing)
         n, nb = 64, len(self.vehicle.bogies)
         block = TickBlock(np.arange(n, dtype=np.int64), np.zeros((n, self.n_channels)),
                           np.ones((n, nb), bool), np.zeros((n, nb), np.uint8), True)
@@ -391,7 +397,7 @@ class Daemon:
             if self._pending_raw:
                 self._capture_raw()
             if self.first_estimate_published_at is None and self.link is not None and self.processing.sample_index >= 0:
-                self.publish_estimates()  # the first estimates right after the first block, not a period later
+                self._publish_first_estimates()
             self.consecutive_errors = 0
         except Exception:  # noqa: BLE001 - supervised: count, log, and give up if it persists
             self.processing_errors += 1
@@ -486,6 +492,18 @@ class Daemon:
             self.first_estimate_published_at = time.monotonic()
             log.info("first estimates published %.3f s after start", self.first_estimate_published_at - self.t_start)
         return len(groups)
+
+    def _publish_first_estimates(self) -> None:
+        """The first estimates right after the first block, not a publish period later, as soon as a
+        subscriber can receive them (a put before the peer's subscription has arrived is lost; the
+        periodic task publishes anyway, so without subscribers nothing is held back)."""
+        if self._first_key is None:
+            ests = self.processing.estimates()
+            if not ests:
+                return
+            self._first_key = f"estimates/{ests[0].bogie}/{ests[0].module}"
+        if self.link.matched(self._first_key):
+            self.publish_estimates()
 
     def snapshot(self) -> None:
         ests = [estimate_dict(e) for e in self.processing.estimates()]
