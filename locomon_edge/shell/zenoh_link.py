@@ -59,19 +59,31 @@ class ZenohLink:
     def key(self, suffix: str) -> str:
         return f"{self.prefix}/{suffix}" if suffix else self.prefix
 
+    def _publisher(self, key: str):
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key,
+                encoding=self._z.Encoding.APPLICATION_JSON,
+                congestion_control=self._z.CongestionControl.DROP,
+            )
+            self._publishers[key] = pub
+            self._declared.append(pub)
+        return pub
+
+    def matched(self, suffix: str) -> bool:
+        """True when a subscriber for ``<prefix>/<suffix>`` is known to this session (a put made
+        before the peer's subscription has arrived reaches nobody); True if it cannot be asked."""
+        try:
+            return bool(self._publisher(self.key(suffix)).matching_status.matching)
+        except Exception:  # noqa: BLE001 - closed session, older zenoh: do not hold a publication back
+            return True
+
     def put(self, suffix: str, obj, payload: bytes | None = None) -> bool:
         """Publish ``obj`` as JSON (or raw ``payload``) on ``<prefix>/<suffix>``; never blocks."""
         key = self.key(suffix)
-        pub = self._publishers.get(key)
         try:
-            if pub is None:
-                pub = self.session.declare_publisher(
-                    key,
-                    encoding=self._z.Encoding.APPLICATION_JSON,
-                    congestion_control=self._z.CongestionControl.DROP,
-                )
-                self._publishers[key] = pub
-                self._declared.append(pub)
+            pub = self._publisher(key)
             pub.put(payload if payload is not None else json.dumps(obj, separators=(",", ":")).encode())
             self.puts += 1
             return True
