@@ -394,6 +394,31 @@ modules:
       - {name: Csx, quantity: yaw_damping, kind: yaw_damper, positions: [L, R], motion: velocity, direction: x, scale: 2 dd}
     known:                              # not in the paper: the lateral dampers' yaw moment (x = +-0.5 m), with Csy from the lateral module
       - {name: Csy_yaw_moment, kind: secondary_lateral_damper, positions: [F, R], motion: velocity, direction: y, value: lateral.Csy}
+  # Not in the paper: one module per traction motor (nose-suspended: hung on its axle by the stiff
+  # motor bearings, on the frame by the nose link). Moments about the axle centre line, where the
+  # bearing forces pass: I_axle * alpha = I_pitch alpha + m ((cg - axle) x a_cg)_pitch
+  #   = -lm * (Kmz * Dmz + Cmz * Vmz),  lm = 0.95 m (link to axle; scale '0.95', sign -1),
+  # Dmz/Vmz the nose's motion relative to the frame at the link [m, m/s], Kmz [N/m], Cmz [N s/m].
+  # Each motor's own equation: its link cannot mix with the other two (in `vertical` the three link
+  # velocities are nearly dependent near 100 km/h). Needs the motor's mass and pitch inertia.
+  motor_link_1:
+    enabled: false
+    output: {body: traction_motor, axle_slot: 1, dof: pitch, about: axle}
+    parameters:
+      - {name: Kmz1, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['1'], motion: displacement, direction: z, scale: '0.95', sign: -1}
+      - {name: Cmz1, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['1'], motion: velocity, direction: z, scale: '0.95', sign: -1}
+  motor_link_2:
+    enabled: false
+    output: {body: traction_motor, axle_slot: 2, dof: pitch, about: axle}
+    parameters:
+      - {name: Kmz2, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['2'], motion: displacement, direction: z, scale: '0.95', sign: -1}
+      - {name: Cmz2, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['2'], motion: velocity, direction: z, scale: '0.95', sign: -1}
+  motor_link_3:
+    enabled: false
+    output: {body: traction_motor, axle_slot: 3, dof: pitch, about: axle}
+    parameters:
+      - {name: Kmz3, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['3'], motion: displacement, direction: z, scale: '0.95', sign: -1}
+      - {name: Cmz3, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['3'], motion: velocity, direction: z, scale: '0.95', sign: -1}
 
 # The on-board daemon (`locomon-edge run`), its Zenoh link and its store-and-forward outbox.
 # Parsed by locomon_edge/daemon_settings.py; every key is optional (the values shown are defaults).

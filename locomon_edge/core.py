@@ -40,7 +40,7 @@ from .dsp import MotionChain
 from .estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
 from .identifiability import ModuleIdentifiability, analyse_module, resolution
 from .kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos, relative_row
-from .modules import ModuleSpec, element_direction, frame_side, lever, parameter_elements, reference_value
+from .modules import ModuleSpec, element_direction, frame_side, module_lever, output_weights, parameter_elements, reference_value
 from .plausibility import FramePlausibility
 from .records import ParameterEstimate
 from .ticks import TickBlock
@@ -92,8 +92,8 @@ class ModuleRuntime:
 
 
 def module_functionals(vehicle, index: DofIndex, bogie: str, spec: ModuleSpec):
-    """Rows over the DOFs: one per parameter (eq. (1) of modules.py), then the output DOF."""
-    frame = vehicle.bodies[f"{bogie}.bogie_frame"]
+    """Rows over the DOFs: one per parameter (eq. (1) of modules.py), then the output functional
+    w (``modules.output_weights``: the output DOF of the frame, or a motor's moment about its axle)."""
     rows, elements, refs = [], [], []
     for p in tuple(spec.parameters) + tuple(k.as_parameter() for k in spec.known):
         els = parameter_elements(vehicle, bogie, p)
@@ -101,15 +101,15 @@ def module_functionals(vehicle, index: DofIndex, bogie: str, spec: ModuleSpec):
         for e in els:
             fb, pf, ob, po = frame_side(e)
             u = element_direction(e, p.direction)
-            g = lever(e, u, frame.cg_m, spec.output_dof)
+            g = module_lever(vehicle, bogie, spec, e, u)
             row += g * relative_row(index, vehicle, ob, po, fb, pf, u)
         rows.append(row)
         elements.append(tuple(e.id for e in els))
         refs.append(reference_value(vehicle, bogie, p, els))
+    body, w, inertia = output_weights(vehicle, bogie, spec)
     out = np.zeros(index.n)
-    out[index.index(frame.name, spec.output_dof)] = 1.0
-    i = spec.inertia_index
-    inertia = frame.mass_kg if i is None else frame.inertia_kg_m2[i]
+    o = index.offset[body]
+    out[o:o + 6] = w
     return np.array(rows), out, tuple(elements), np.array(refs), float(inertia)
 
 

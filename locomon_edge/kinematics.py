@@ -243,6 +243,20 @@ class Kinematics:
                 T = proj - U @ np.linalg.pinv(K @ U, rcond=1e-9) @ K @ proj
             self.Hp = T @ np.linalg.pinv(H @ T, rcond=rcond)
         self.observed_dof = np.diag(proj) > 1.0 - 1e-6  # fully observed (not only in a combination)
+        if np.array_equal(H, Hd):
+            # design rows: a quantity that needs DOFs no channel resolves but the stiff motor bearings
+            # tie to observed ones (a motor's moment balance about its axle needs its pitch) is
+            # completed through them, C -> C T (the calibrated path's T is already in Hp). Only such
+            # rows change; every other row is used as given (bit-identical).
+            K = _rigid_rows(self.index, vehicle)
+            if K.size:
+                U = np.eye(self.index.n) - proj
+                T = proj - U @ np.linalg.pinv(K @ U, rcond=1e-9) @ K @ proj
+                dC = C @ (T - proj)  # what the completion adds to each row
+                rows = np.nonzero(np.abs(dC).max(axis=1) > 1e-9 * np.maximum(np.abs(C).max(axis=1), 1e-300))[0]
+                if rows.size:
+                    C = C.copy()
+                    C[rows] = C[rows] @ T
         self.C = C
         self.M = _clean(C @ self.Hp)  # (n_q, n_used)
         # tilting angles seen by the fitted horizontal channels that some quantity needs

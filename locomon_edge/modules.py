@@ -21,6 +21,12 @@ The paper writes the same column as ``X_j = sign * scale * D_j`` (``2 Dpy1``, ``
 the parser checks them against the geometry (scale = sum_e |g_e|; sign = the sign of g_e where
 all elements agree), so a wrong factor in the config is an error, not a silent bias.
 The geometry symbols (dp, lp, ds, ls, dd) are derived from element positions (``geometry:``).
+
+Not in the paper: a module may write the balance of another body tied to the frame, ``output:
+{body: traction_motor, axle_slot: N, dof: pitch, about: axle}`` (the per-motor nose-link modules):
+Y = I_axle * (w . a_motor), the moments of the motor's inertia forces about its axle centre line,
+where the motor bearings' forces pass (:func:`output_weights`); the link's reaction on the motor
+gives g_e = -((p_motor - axle) x u) . axis (:func:`module_lever`).
 """
 
 from __future__ import annotations
@@ -133,11 +139,19 @@ class KnownTerm:
 
 @dataclass(frozen=True)
 class ModuleSpec:
+    """``output_body`` the body whose balance the module writes (``bogie_frame``, or a per-axle body
+    such as ``traction_motor`` with ``output_axle_slot`` 1..3); ``about`` the moment reference of a
+    rotation: ``cg`` (the body's centre of gravity) or ``axle`` (the centre of its axle, the hinge
+    line of a nose-suspended motor), see :func:`output_weights`."""
+
     name: str
-    output_dof: str  # one of DOFS, of the bogie frame
+    output_dof: str  # one of DOFS, of the output body
     parameters: tuple[ParameterSpec, ...]
     enabled: bool = True
     known: tuple[KnownTerm, ...] = ()
+    output_body: str = "bogie_frame"
+    output_axle_slot: int = 0  # 0: a per-bogie body (the frame)
+    about: str = "cg"  # "cg" | "axle"
 
     @property
     def inertia_index(self) -> int | None:
@@ -211,6 +225,68 @@ def lever(e: Element, u, frame_cg, dof: str) -> float:
         return u["xyz".index(dof)]
     r = (p[0] - frame_cg[0], p[1] - frame_cg[1], p[2] - frame_cg[2])
     return _cross(r, u)[_AXIS_OF_ROTATION[dof]]
+
+
+def output_body_name(vehicle: Vehicle, bogie: str, spec: ModuleSpec) -> str:
+    """Vehicle body name of the module's output body on this bogie (``A.traction_motor_1``)."""
+    if spec.output_axle_slot:
+        return f"{bogie}.{spec.output_body}_{vehicle.bogie(bogie).axles[spec.output_axle_slot - 1]}"
+    return f"{bogie}.{spec.output_body}"
+
+
+def reference_point(vehicle: Vehicle, bogie: str, spec: ModuleSpec) -> tuple[float, float, float]:
+    """Moment reference of the module: the output body's cg, or (``about: axle``) its axle's centre
+    (the wheelset's cg: the motor bearings' line passes through it)."""
+    body = vehicle.bodies[output_body_name(vehicle, bogie, spec)]
+    if spec.about == "axle":
+        return vehicle.bodies[f"{bogie}.wheelset_{vehicle.bogie(bogie).axles[spec.output_axle_slot - 1]}"].cg_m
+    return body.cg_m
+
+
+def module_lever(vehicle: Vehicle, bogie: str, spec: ModuleSpec, e: Element, u) -> float:
+    """g_e of eq. (1) for the module's output body: the frame as in :func:`lever`; another body b
+    that the element ties to the frame takes the reaction -f u at its own attachment point, so
+    g_e = -((p_b - ref) x u) . axis (- u . dof for a translation), with m_e still the motion of b
+    relative to the frame. Raises ValueError if the element does not act on the output body."""
+    fb, _, ob, po = frame_side(e)
+    name = output_body_name(vehicle, bogie, spec)
+    if spec.output_body == "bogie_frame":
+        if fb != name:
+            raise ValueError(f"element {e.id} does not act on {name}")
+        return lever(e, u, vehicle.bodies[name].cg_m, spec.output_dof)
+    if ob != name:
+        raise ValueError(f"element {e.id} does not act on {name}")
+    if spec.output_dof in TRANSLATIONS:
+        return -u["xyz".index(spec.output_dof)]
+    ref = reference_point(vehicle, bogie, spec)
+    r = (po[0] - ref[0], po[1] - ref[1], po[2] - ref[2])
+    return -_cross(r, u)[_AXIS_OF_ROTATION[spec.output_dof]]
+
+
+def output_weights(vehicle: Vehicle, bogie: str, spec: ModuleSpec) -> tuple[str, tuple[float, ...], float]:
+    """(body, w (6,), I) with Y = I * (w . a_body) the module's output, a_body the body's cg
+    accelerations (x, y, z, roll, pitch, yaw). A translation: w = e_dof, I = mass. A rotation about
+    the cg: w = e_dof, I = the principal inertia. About another point ref (``about: axle``): the
+    moment of the inertia forces about ref, I_k alpha_k + m ((c - ref) x a_cg)_k, written with
+    I = I_k + m |(c - ref) perpendicular to axis k|^2 (the inertia about the axle line) and w = those
+    weights / I. The forces through ref (the motor bearings on the axle) then drop out."""
+    name = output_body_name(vehicle, bogie, spec)
+    body = vehicle.bodies[name]
+    w = [0.0] * 6
+    if spec.output_dof in TRANSLATIONS:
+        w[DOFS.index(spec.output_dof)] = 1.0
+        return name, tuple(w), float(body.mass_kg)
+    k = _AXIS_OF_ROTATION[spec.output_dof]
+    ref = reference_point(vehicle, bogie, spec)
+    r = [body.cg_m[i] - ref[i] for i in range(3)]
+    w[3 + k] = float(body.inertia_kg_m2[k])
+    for j in range(3):
+        ej = [0.0, 0.0, 0.0]
+        ej[j] = 1.0
+        w[j] = body.mass_kg * _cross(r, ej)[k]
+    perp2 = sum(r[i] ** 2 for i in range(3) if i != k)
+    inertia = float(body.inertia_kg_m2[k] + body.mass_kg * perp2)
+    return name, tuple(x / inertia for x in w), inertia
 
 
 def parameter_elements(vehicle: Vehicle, bogie: str, p: ParameterSpec) -> tuple[Element, ...]:
@@ -358,17 +434,25 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
     geometry = _derive_geometry(sec.section("geometry", {}), vehicle)
     modules: list[ModuleSpec] = []
     bogie = vehicle.bogies[0].name
-    frame = vehicle.bodies[f"{bogie}.bogie_frame"]
     for mname, _ in sec.items():
         if mname == "geometry":
             continue
         ms = sec.section(mname)
         enabled = ms.bool("enabled", True)
         osec = ms.section("output")
-        body = osec.str("body", "bogie_frame", choices=["bogie_frame"])
+        body = osec.str("body", "bogie_frame", choices=["bogie_frame", "traction_motor"])
+        slot = 0
+        if body != "bogie_frame":
+            slot = osec.int("axle_slot", min=1, max=len(vehicle.bogies[0].axles))
+            if not isinstance(slot, int):
+                slot = 0
         dof = osec.str("dof", choices=DOFS)
+        about = osec.str("about", "cg", choices=["cg", "axle"])
+        if about == "axle" and not slot:
+            osec.error("about", f"'axle' needs a per-axle output body with axle_slot (got {about!r})")
+            about = "cg"
         osec.reject_unknown()
-        del body
+        out_spec = ModuleSpec(mname, dof, (), True, (), body, slot, about)
         plist = ms.list("parameters")
         params: list[ParameterSpec] = []
         seen: set[str] = set()
@@ -390,7 +474,7 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
             ps.reject_unknown()
             spec = ParameterSpec(name, quantity, kind, positions, motion, direction, expr, scale, sign)
             if kind and positions and dof in DOFS and direction in ("x", "y", "z") and motion in _UNIT:
-                _check_parameter(ps, vehicle, bogie, frame.cg_m, dof, spec)
+                _check_parameter(ps, vehicle, bogie, out_spec, spec)
             params.append(spec)
         if not params:
             ms.error("parameters", "a module needs at least one parameter")
@@ -410,7 +494,7 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
                     ks.error("positions", f"no such element {e.args[0]} (kind {kt.kind!r}, positions {list(kt.positions)})")
             known.append(kt)
         ms.reject_unknown()
-        modules.append(ModuleSpec(mname, dof, tuple(params), enabled, tuple(known)))
+        modules.append(ModuleSpec(mname, dof, tuple(params), enabled, tuple(known), body, slot, about))
     names = {m.name: m for m in modules}
     for mi, m in enumerate(modules):
         for ki, kt in enumerate(m.known):
@@ -425,7 +509,8 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
     return ModulesSettings(geometry, tuple(modules))
 
 
-def _check_parameter(ps: Section, vehicle: Vehicle, bogie: str, cg, dof: str, spec: ParameterSpec) -> None:
+def _check_parameter(ps: Section, vehicle: Vehicle, bogie: str, module: ModuleSpec, spec: ParameterSpec) -> None:
+    dof = module.output_dof
     try:
         els = parameter_elements(vehicle, bogie, spec)
     except KeyError as e:
@@ -433,12 +518,12 @@ def _check_parameter(ps: Section, vehicle: Vehicle, bogie: str, cg, dof: str, sp
         return
     gs = []
     for e in els:
-        try:
-            frame_side(e)
-        except ValueError:
-            ps.error("kind", f"{spec.kind} does not act on the bogie frame (got {spec.kind!r})")
-            return
         u = element_direction(e, spec.direction)
+        try:
+            g = module_lever(vehicle, bogie, module, e, u)
+        except ValueError:
+            ps.error("kind", f"{spec.kind} does not act on the module's {module.output_body} (got {spec.kind!r})")
+            return
         want = {"x": 0, "y": 1, "z": 2}[spec.direction]
         if e.type == "axial" and abs(u[want]) < 0.999:
             ps.error("direction", f"{e.id} acts along {tuple(round(c, 3) for c in u)}, not {spec.direction} (got {spec.direction!r})")
@@ -447,7 +532,7 @@ def _check_parameter(ps: Section, vehicle: Vehicle, bogie: str, cg, dof: str, sp
         if not vals:
             ps.error("motion", f"{e.id} has no {'stiffness' if spec.motion == 'displacement' else 'damping'} (got {spec.motion!r})")
             return
-        gs.append(lever(e, u, cg, dof))
+        gs.append(g)
     total = sum(abs(g) for g in gs)
     if total < 1e-9:
         ps.error("kind", f"{spec.kind} at {list(spec.positions)} exerts no force/moment on the frame's {dof} (got {spec.kind!r})")

@@ -4,7 +4,8 @@
 
 DIR holds a simulator run (truth.npz, truth.json). The modules' columns are built from the true
 element relative motions ``elem.<id>.d|v`` (along each element's axis, point_b relative to
-point_a) and the output from the true frame acceleration ``body.<bogie>.bogie_frame.acc``, then
+point_a) and the output from the true acceleration of the module's body (``body.<bogie>.bogie_frame.acc``;
+a motor module: its moment about the axle from ``body.<bogie>.traction_motor_<n>.acc``), then
 go through the *same* common filter and RLS as the sensor path (MonitoringCore(source="motions")).
 The difference between this report and ``analyze`` on the same run is the error the sensor
 chain adds; this report's own error is the paper's model error (e.g. an averaged pair cannot
@@ -26,16 +27,14 @@ def truth_signals(core, truth_npz) -> "tuple":
     """(sample_index (n,), signals (n, n_q)) for ``core.step_motions`` from truth.npz arrays."""
     import numpy as np
 
-    from locomon_edge.modules import element_component, frame_side, lever, parameter_elements
+    from locomon_edge.modules import element_component, frame_side, module_lever, output_weights, parameter_elements
     from locomon_edge.modules import element_direction
 
     v = core.vehicle
     t = np.asarray(truth_npz["t"], float)
     n = t.shape[0]
     sig = np.zeros((n, len(core.quantity_names)))
-    dofs = ("x", "y", "z", "roll", "pitch", "yaw")
     for m in core.modules:
-        frame = v.bodies[f"{m.bogie}.bogie_frame"]
         terms = list(zip(m.q_cols, m.spec.parameters)) + list(zip(m.known_cols, (k.as_parameter() for k in m.spec.known)))
         for qcol, p in terms:
             key = "d" if p.motion == "displacement" else "v"
@@ -44,13 +43,14 @@ def truth_signals(core, truth_npz) -> "tuple":
                 fb, _, _, _ = frame_side(e)
                 s = 1.0 if e.body_a == fb else -1.0  # truth: point_b relative to point_a
                 u = element_direction(e, p.direction)
-                g = lever(e, u, frame.cg_m, m.spec.output_dof)
+                g = module_lever(v, m.bogie, m.spec, e, u)
                 arr = np.asarray(truth_npz[f"elem.{e.id}.{key}"], float)
                 x = arr[:, element_component(e, p.direction)] if arr.ndim == 2 else arr
                 col += g * s * x
             sig[:, qcol] = col
-        acc = np.asarray(truth_npz[f"body.{frame.name}.acc"], float)
-        sig[:, m.q_out] = acc[:, dofs.index(m.spec.output_dof)]
+        body, w, _ = output_weights(v, m.bogie, m.spec)  # the frame's output DOF, or a motor's moment
+        acc = np.asarray(truth_npz[f"body.{body}.acc"], float)
+        sig[:, m.q_out] = acc @ np.asarray(w)
     idx = np.rint(t * core.fs_hz).astype(np.int64)
     if n > 1 and np.any(np.diff(idx) != 1):
         from locomon_edge.errors import InputError
