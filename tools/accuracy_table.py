@@ -10,7 +10,8 @@ Simulates (with the default sensor errors on) `fault-free` (track seeds 1 and 2)
 the run's commissioning record (``commissioning.yaml``, which the simulator writes: the sensor
 gains and positions its installation's tilt/flip test and survey would give; config key
 ``commissioning.file``), and the ground-truth drive (tools/truth_drive.py) on each run, plus the
-effect of a 2 % error in the configured frame mass and yaw inertia. Writes a JSON file and the markdown tables into README.md between the
+effect of a 2 % error in the configured frame mass and yaw inertia, and the per-motor nose-link
+modules (shipped off) switched on against the vertical module's single Kmz/Cmz. Writes a JSON file and the markdown tables into README.md between the
 ``<!-- accuracy-table:begin -->`` and ``<!-- accuracy-table:end -->`` markers.
 
 Bounds (issue 3 "Acceptance"): |error_pct| <= 3 for the strong-signal parameters (Kpx, end-axle
@@ -86,6 +87,9 @@ def entries(report: dict) -> dict:
                     out[(b, m, e["name"])] = e
     return out
 
+
+# the per-motor nose-link modules are shipped off; the table reports them switched on
+MOTOR_LINK_ON = {f"modules.motor_link_{i}.enabled": True for i in (1, 2, 3)}
 
 # analysed variants: (report key, layout, with the run's commissioning record)
 VARIANTS = (("recommended", "recommended", False), ("recommended cal", "recommended", True),
@@ -178,6 +182,11 @@ def run(work: Path, duration_s: float | None, reuse: bool, draws: int = 0) -> di
                         vals.setdefault(f"{b}.{m}.{name}", []).append(e["estimate"])
                 case["systematic"][key] = {k: float(np.std(v, ddof=1)) for k, v in vals.items()}
             results["timing_s"][f"systematic {label} ({draws} draws)"] = time.perf_counter() - t0
+        # the per-motor nose-link modules (off by default): recommended layout with the record, and truth
+        case["motor_link"] = {
+            "rec cal": analyze(d / "channels.npz", config_for("recommended", d / "commissioning.yaml", MOTOR_LINK_ON),
+                               truth, progress=False)[0],
+            "truth": truth_drive(d, config_for("recommended", None, MOTOR_LINK_ON), truth_json=truth)[0]}
         results["cases"][label] = case
     results["extra"] = {}
     for label, scenario, ov in EXTRA_CASES:
@@ -284,6 +293,7 @@ def summarise(results: dict) -> tuple[str, dict]:
         lines.append("")
         summary["cases"][label] = {"rows": rows, "within_bounds": counts, "truth_within_2std": cover,
                                    "truth_within_2_total_std": cover_tot}
+    lines.extend(motor_link_lines(results, summary))
     lines.append("#### Quasi-static checks (recommended layout, same bounds, informational)")
     lines.append("")
     summary["extra"] = {}
@@ -323,6 +333,55 @@ def summarise(results: dict) -> tuple[str, dict]:
         lines.append(f"| {name} | {m} | {_fmt(d['mass +2 %'], 2)} | {_fmt(d['yaw inertia +2 %'], 2)} |")
     lines.append("")
     return "\n".join(lines), summary
+
+
+def motor_link_lines(results: dict, summary: dict) -> list[str]:
+    """Markdown: single Kmz/Cmz of the vertical module against the per-motor modules (recommended
+    layout with the record, and their ground-truth drive), each case; bound +-3 % (on the fault
+    case: of sensor-driven minus ground-truth-driven, as above)."""
+    cases = {k: c for k, c in results["cases"].items() if "motor_link" in c}
+    if not cases:
+        return []
+    lines = ["#### Per-motor nose-link modules (off by default; recommended layout with the record, informational)",
+             "",
+             "error_pct of single Kmz/Cmz from the 22-parameter `vertical` module and from the per-motor "
+             "`motor_link_N` modules (README \"Estimation core\"); *motor truth* = the motor modules ground-truth-driven.",
+             ""]
+    head = ["bogie", "parameter"]
+    for label in cases:
+        head += [f"{label}: vertical", f"{label}: motor", f"{label}: motor truth"]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---|" * len(head))
+    counts = {label: {"vertical": [0, 0], "motor": [0, 0]} for label in cases}
+    summary["motor_link"] = {label: {"rows": []} for label in cases}
+    for b in ("A", "B"):
+        for kind in ("Kmz", "Cmz"):
+            for i in (1, 2, 3):
+                name = f"{kind}{i}"
+                cells = [b, name]
+                for label, case in cases.items():
+                    vert = entries(case["reports"]["recommended cal"]).get((b, "vertical", name), {}).get("error_pct")
+                    mot = entries(case["motor_link"]["rec cal"]).get((b, f"motor_link_{i}", name), {}).get("error_pct")
+                    tru = entries(case["motor_link"]["truth"]).get((b, f"motor_link_{i}", name), {}).get("error_pct")
+                    vt = entries(case["reports"]["truth"]).get((b, "vertical", name), {}).get("error_pct")
+                    fault = label == "paper-fault-case"
+                    for what, val, ref in (("vertical", vert, vt), ("motor", mot, tru)):
+                        if val is None:
+                            continue
+                        judged = val - ref if (fault and ref is not None) else val
+                        counts[label][what][0 if abs(judged) <= 3.0 else 1] += 1
+                    summary["motor_link"][label]["rows"].append(
+                        {"bogie": b, "name": name, "vertical": vert, "motor": mot, "motor_truth": tru})
+                    cells += [_fmt(vert), _fmt(mot), _fmt(tru)]
+                lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Within ±3 %: " + "; ".join(
+        f"{label}: vertical {c['vertical'][0]}/{sum(c['vertical'])}, motor {c['motor'][0]}/{sum(c['motor'])}"
+        for label, c in counts.items()) + ".")
+    lines.append("")
+    for label, c in counts.items():
+        summary["motor_link"][label]["within_3pct"] = c
+    return lines
 
 
 def write_readme(table: str, readme: Path) -> None:

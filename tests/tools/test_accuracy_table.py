@@ -59,3 +59,30 @@ def test_summary_counts_bounds_per_variant_and_total_std_coverage():
     assert c["truth_within_2std"]["recommended cal"] == (0, 3)
     assert c["truth_within_2_total_std"]["recommended cal"] == (1, 3)
     assert "Within bounds: recommended 1/3, recommended cal 3/3, paper 0/3, paper cal 3/3." in table
+
+
+def _motor_report(vert: dict, motor: dict) -> dict:
+    def par(n, e):
+        return {"name": n, "identifiable": True, "estimate": 1.0 + e / 100, "true": 1.0, "std": 0.01, "error_pct": e}
+
+    mods = {"vertical": {"parameters": [par(n, e) for n, e in vert.items()], "combinations": []}}
+    for n, e in motor.items():
+        mods.setdefault(f"motor_link_{n[-1]}", {"parameters": [], "combinations": []})["parameters"].append(par(n, e))
+    return {"bogies": {"A": mods}}
+
+
+def test_motor_link_section_counts_vertical_and_motor_singles_within_3_pct():
+    vert = {"Cmz1": -3.6, "Cmz2": 5.1, "Kmz1": 0.5}
+    mot = {"Cmz1": 7.0, "Cmz2": 2.0, "Kmz1": 1.8}
+    zero = {k: 0.0 for k in vert}
+    reports = {k: _motor_report(vert, {}) for k, _, _ in VARIANTS}
+    reports["truth"] = _motor_report(zero, {})
+    case = {"duration_s": 10.0, "reports": reports,
+            "motor_link": {"rec cal": _motor_report({}, mot), "truth": _motor_report({}, {k: 0.5 for k in mot})}}
+    results = {"cases": {"fault-free": case}, "extra": {},
+               "inertia_error": {"mass +2 %": reports["recommended"], "yaw inertia +2 %": reports["recommended"]}}
+    table, summary = summarise(results)
+    m = summary["motor_link"]["fault-free"]
+    assert m["within_3pct"] == {"vertical": [1, 2], "motor": [2, 1]}
+    assert "| A | Cmz1 | -3.6 | +7.0 | +0.5 |" in table
+    assert "Within ±3 %: fault-free: vertical 1/3, motor 2/3." in table
