@@ -401,6 +401,9 @@ modules:
   # Dmz/Vmz the nose's motion relative to the frame at the link [m, m/s], Kmz [N/m], Cmz [N s/m].
   # Each motor's own equation: its link cannot mix with the other two (in `vertical` the three link
   # velocities are nearly dependent near 100 km/h). Needs the motor's mass and pitch inertia.
+  # Off: with one motor accelerometer the motor's motion at the axle comes from the wheelset through
+  # the bearings taken as rigid (200 MN/m), which reads Cmz +2..+17 % high (README "Accuracy"); a
+  # failed link damper still reads ~0.
   motor_link_1:
     enabled: false
     output: {body: traction_motor, axle_slot: 1, dof: pitch, about: axle}
