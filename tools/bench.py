@@ -29,7 +29,8 @@ latencies), so they include whatever load the machine had (printed with the tabl
   estimate received here, with the warm numba cache and with an empty one (``_cold``).
 * The daemon's frame path in this process (``daemon_path_*``): the replay's 10 ms slices through
   the tick assembler (CRC, decode, alignment), the core, the sensor monitor and the diagnosis, CPU
-  ms per second of data each: where the live daemon's CPU goes.
+  ms per second of data each: where the live daemon's CPU goes; back to back, and paced at real
+  time for 5 s (``daemon_path_paced_*``: the cost of each 10 ms wake-up with cold caches).
 * The simulator on the paper case (``tools/simulate.py``, whole command).
 * ``--vcan`` (optional, for CI's guest stage): in the emulated guest kernel, frames per second
   the daemon's SocketCAN receive path sustains over a bare python-can receive loop.
@@ -268,19 +269,22 @@ def bench_core(table: Path, quick: bool) -> dict:
     return out
 
 
-def bench_daemon_path(blf: Path, slice_s: float = 0.01) -> dict:
+def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500) -> dict:
     """The daemon's per-frame path in this process, in the replay's 10 ms slices: CPU ms per second
     of data in the tick assembler (CRC, decode, alignment), the core, the sensor monitor and the
-    diagnosis: where the live daemon's CPU goes (its asyncio, Zenoh and outbox work excluded)."""
+    diagnosis: where the live daemon's CPU goes (its asyncio, Zenoh and outbox work excluded).
+
+    Twice: back to back (``daemon_path_*``), and paced (``daemon_path_paced_*``, the first
+    ``paced_slices`` slices, each started ``slice_s`` after the one before, as the live daemon does):
+    on this shared VM the same work costs several times as much CPU when the process has been off the
+    CPU for 10 ms (caches and predictors cold), which is most of the gap between the back-to-back sum
+    and ``daemon_cpu_pct``."""
     from locomon_edge.canlog import iter_frame_batches
     from locomon_edge.config import load_config
     from locomon_edge.shell.processing import Processing
     from locomon_edge.ticks import TickAssembler
 
     cfg = load_config(CONFIG)
-    asm = TickAssembler.from_config(cfg)
-    asm.warm_up()
-    proc = Processing(cfg)
     slices = []
     for batch in iter_frame_batches(blf, 512):
         edges = np.searchsorted(batch.timestamp, np.arange(batch.timestamp[0], batch.timestamp[-1] + slice_s, slice_s),
@@ -290,35 +294,54 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01) -> dict:
             if end > start:
                 slices.append(batch.take(slice(start, end)))
                 start = end
-    t = {"assembler": 0.0, "core": 0.0, "sensor_monitor": 0.0, "diagnosis": 0.0}
-    ticks = 0
-    clock = time.thread_time
-    core, sensors = proc.core, proc.sensors
-    for part in slices:
-        exp = np.where(part.channel == 0, 0, np.where(part.channel == 1, 1, -1)).astype(np.int64)
-        t0 = clock()
-        blocks = asm.push(part, exp)
-        t["assembler"] += clock() - t0
-        for blk in blocks:
+    warm = TickAssembler.from_config(cfg)
+    warm.warm_up()
+
+    def run(parts, pace_s: float):
+        asm = TickAssembler.from_config(cfg)
+        proc = Processing(cfg)
+        t = {"assembler": 0.0, "core": 0.0, "sensor_monitor": 0.0, "diagnosis": 0.0}
+        ticks = 0
+        clock = time.thread_time
+        core, sensors = proc.core, proc.sensors
+        due = time.perf_counter()
+        for part in parts:
+            if pace_s:
+                due += pace_s
+                wait = due - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+            exp = np.where(part.channel == 0, 0, np.where(part.channel == 1, 1, -1)).astype(np.int64)
             t0 = clock()
-            core.step(blk)
-            t1 = clock()
-            if sensors is not None:
-                proc.report = sensors.process(blk)
-            proc.sample_index = int(blk.sample_index[-1])
-            proc.invalidate()
-            t2 = clock()
-            t["core"] += t1 - t0
-            t["sensor_monitor"] += t2 - t1
-            ticks += len(blk)
-            if proc.due():
+            blocks = asm.push(part, exp)
+            t["assembler"] += clock() - t0
+            for blk in blocks:
                 t0 = clock()
-                proc.diagnose()
-                t["diagnosis"] += clock() - t0
-    seconds = ticks / float(cfg.can.sample_rate_hz)
+                core.step(blk)
+                t1 = clock()
+                if sensors is not None:
+                    proc.report = sensors.process(blk)
+                proc.sample_index = int(blk.sample_index[-1])
+                proc.invalidate()
+                t2 = clock()
+                t["core"] += t1 - t0
+                t["sensor_monitor"] += t2 - t1
+                ticks += len(blk)
+                if proc.due():
+                    t0 = clock()
+                    proc.diagnose()
+                    t["diagnosis"] += clock() - t0
+        return t, ticks / float(cfg.can.sample_rate_hz)
+
+    t, seconds = run(slices, 0.0)
     out = {f"daemon_path_{k}_ms_per_s": v / seconds * 1e3 for k, v in t.items()}
     out["daemon_path_total_cpu_pct"] = sum(t.values()) / seconds * 100.0
-    out["daemon_path_block_ticks_mean"] = ticks / max(1, len(slices))
+    out["daemon_path_block_ticks_mean"] = seconds * float(cfg.can.sample_rate_hz) / max(1, len(slices))
+    if paced_slices:
+        t, seconds = run(slices[:paced_slices], slice_s)
+        out.update({f"daemon_path_paced_{k}_ms_per_s": v / seconds * 1e3 for k, v in t.items()})
+        out["daemon_path_paced_total_cpu_pct"] = sum(t.values()) / seconds * 100.0
+        out["daemon_path_paced_seconds"] = seconds
     return out
 
 
@@ -653,7 +676,14 @@ def details(fig: dict) -> list[str]:
                    f"tick assembler (CRC, decode, alignment) {fig['daemon_path_assembler_ms_per_s']:.1f}, core "
                    f"{fig['daemon_path_core_ms_per_s']:.1f}, sensor monitor {fig['daemon_path_sensor_monitor_ms_per_s']:.1f}, "
                    f"diagnosis {fig['daemon_path_diagnosis_ms_per_s']:.1f}: {fig['daemon_path_total_cpu_pct']:.1f} % of a "
-                   f"core before asyncio, Zenoh and the outbox.")
+                   f"core before asyncio, Zenoh and the outbox, back to back"
+                   + (f"; paced at real time (each slice 10 ms after the last, as in the daemon; first "
+                      f"{fig['daemon_path_paced_seconds']:.0f} s): assembler {fig['daemon_path_paced_assembler_ms_per_s']:.1f}, "
+                      f"core {fig['daemon_path_paced_core_ms_per_s']:.1f}, sensor monitor "
+                      f"{fig['daemon_path_paced_sensor_monitor_ms_per_s']:.1f}, diagnosis "
+                      f"{fig['daemon_path_paced_diagnosis_ms_per_s']:.1f}: {fig['daemon_path_paced_total_cpu_pct']:.1f} % "
+                      "(the same work after 10 ms off the CPU, caches cold on this shared VM)"
+                      if "daemon_path_paced_total_cpu_pct" in fig else "") + ".")
     if "core_step_only_x_realtime" in fig:
         out.append(f"Core: step only {fig['core_step_only_x_realtime']:.0f}x real time, one estimates() "
                    f"{fig['core_estimates_ms']:.2f} ms; whole chain {fig['core_us_per_sample']:.1f} us a tick in 200-tick "
