@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import core_kernel as ck
+from .daemon_settings import short_gap_s
 from .dsp import MotionChain
 from .estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
 from .identifiability import ModuleIdentifiability, analyse_module, resolution
@@ -60,7 +61,6 @@ def _estimate(values: tuple) -> ParameterEstimate:
     e = object.__new__(ParameterEstimate)
     e.__dict__.update(zip(_ESTIMATE_FIELDS, values))
     return e
-SHORT_GAP_S = 0.003  # invalid stretches up to this long are gated themselves, without gap_settle_s after
 
 
 @dataclass
@@ -274,7 +274,7 @@ class MonitoringCore:
         self._since_reset = 0
         self._since_bad = {m.key: 10**12 for m in self.modules}
         self._gap_run = {m.key: 0 for m in self.modules}  # invalid ticks in a row at the end of the last block
-        self.short_gap_ticks = int(round(SHORT_GAP_S * self.fs_hz))
+        self.short_gap_ticks = int(round(short_gap_s(config) * self.fs_hz))  # daemon.short_gap_ms
         self._started = False
         self.sample_index = -1
         self.n_ticks = 0
@@ -462,7 +462,7 @@ class MonitoringCore:
     def _weights(self, valid: np.ndarray, bad: np.ndarray) -> dict[str, np.ndarray]:
         """Per module: 1 for a tick that enters its RLS, 0 for a bridged/invalid tick of a bus it
         reads, a lost value of a channel it reads, the chain's settling after a (re)start and
-        ``gap_settle_s`` after any such stretch longer than ``SHORT_GAP_S``."""
+        ``gap_settle_s`` after any such stretch longer than ``daemon.short_gap_ms``."""
         n = valid.shape[0]
         if (self._since_reset >= self.settle_ticks and valid.all() and not bad.any()
                 and not any(self._gap_run.values())):
@@ -487,7 +487,7 @@ class MonitoringCore:
             ok = np.all(valid[:, need], axis=1)
             if cols.size:
                 ok &= ~np.any(bad[:, cols], axis=1)
-            # robustness fix: only a gap longer than SHORT_GAP_S restarts the gap_settle_s count (a lone
+            # robustness fix: only a gap longer than daemon.short_gap_ms restarts the gap_settle_s count (a lone
             # lost frame is gated itself; 1 % random loss would otherwise gate nearly every tick)
             gap = self._gap_run.get(m.key, 0)
             if gap == 0 and ok.all():
