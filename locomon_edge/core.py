@@ -41,7 +41,8 @@ from .dsp import MotionChain
 from .estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
 from .identifiability import ModuleIdentifiability, analyse_module, resolution
 from .kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos, relative_row
-from .modules import ModuleSpec, element_direction, frame_side, module_lever, output_weights, parameter_elements, reference_value
+from .modules import (ModuleSpec, bearing_compliance_terms, element_direction, frame_side, module_lever, output_weights,
+                      parameter_elements, reference_value)
 from .plausibility import FramePlausibility
 from .records import ParameterEstimate
 from .ticks import TickBlock
@@ -84,6 +85,8 @@ class ModuleRuntime:
     known_ref: np.ndarray = None  # reference value of each known term's coefficient
     known_acc: np.ndarray = None  # (n_known, n_params): discounted sum of w x' x_known
     slot_index: list = None  # per slot (0, 1): (column positions, quantity indices)
+    comp: tuple = None  # bearing compliance (channels only): (q_bear (n_p,), q_motor_z, cx (n_p,), cy)
+    comp_hist: np.ndarray = None  # (2, 2 n_p + 2) its raw values at t-1, t-2 (see _compliant_xy)
 
     @property
     def key(self) -> str:
@@ -184,7 +187,20 @@ class MonitoringCore:
                 names.extend(f"{bg.name}.{spec.name}.{p.name}" for p in spec.parameters)
                 names.extend(f"{bg.name}.{spec.name}.known.{k.name}" for k in spec.known)
                 names.append(f"{bg.name}.{spec.name}.output")
-                pending.append((bg.name, spec, base, elements, refs, inertia))
+                comp = None
+                if spec.bearing_compliance and source == "channels":
+                    # extra rows (only for such modules): each parameter's row again (its second
+                    # derivative, slot 2) and the motor's vertical acceleration at its cg
+                    motor, c_axle, kb, mass, levers = bearing_compliance_terms(v, bg.name, spec)
+                    q_bear = np.arange(len(rows), len(rows) + len(spec.parameters))
+                    rows.extend(C[:len(spec.parameters)])
+                    names.extend(f"{bg.name}.{spec.name}.bearing.{p.name}" for p in spec.parameters)
+                    mz = np.zeros(self.index.n)
+                    mz[self.index.offset[motor] + 2] = 1.0
+                    rows.append(mz)
+                    names.append(f"{bg.name}.{spec.name}.bearing.motor_z")
+                    comp = (q_bear, len(rows) - 1, np.array([c_axle / (kb * g) for g in levers]), -c_axle * mass / kb)
+                pending.append((bg.name, spec, base, elements, refs, inertia, comp))
         self.functionals = np.array(rows)
         self.quantity_names = tuple(names)
         n_q = len(names)
@@ -212,8 +228,11 @@ class MonitoringCore:
         self._rls_flat = np.zeros(total)
         n_known_total = sum(len(spec.known) * len(spec.parameters) for _, spec, *_ in pending)
         self._known_flat = np.zeros(n_known_total)
+        n_comp_total = sum(2 * (2 * len(spec.parameters) + 2) for _, spec, *_, comp in pending if comp is not None)
+        self._comp_flat = np.zeros(n_comp_total)  # compliance histories (empty without such modules)
+        comp_off = 0
         known_off = 0
-        for mi, (bogie, spec, base, elements, refs, inertia) in enumerate(pending):
+        for mi, (bogie, spec, base, elements, refs, inertia, comp) in enumerate(pending):
             n_p = len(spec.parameters)
             n_k = len(spec.known)
             q_cols = np.arange(base, base + n_p)
@@ -248,6 +267,12 @@ class MonitoringCore:
             m.known_off = known_off
             known_off += n_k * n_p
             m.slot_index = [(np.nonzero(slots == k)[0], q_cols[slots == k]) for k in (0, 1)]
+            if comp is not None:
+                size = 2 * (2 * n_p + 2)
+                m.comp = comp
+                m.comp_hist = self._comp_flat[comp_off:comp_off + size].reshape(2, 2 * n_p + 2)  # a view
+                m.comp_off = comp_off
+                comp_off += size
             if noise is not None:
                 sxx, sxy = noise(m)
                 rls.set_noise_covariance(sxx, sxy)
@@ -258,7 +283,8 @@ class MonitoringCore:
         self.bogie_names = tuple(bg.name for bg in v.bogies)
         self._needs = {}
         for m in self.modules:
-            qs = np.concatenate([m.q_cols, m.known_cols, [m.q_out]]).astype(int)
+            qs = np.concatenate([m.q_cols, m.known_cols, [m.q_out]]
+                                + ([m.comp[0], [m.comp[1]]] if m.comp is not None else [])).astype(int)
             if self.kin is not None:
                 dep = np.abs(self.kin.M[qs]).sum(axis=0)
                 if self.front.gravity:
@@ -344,6 +370,21 @@ class MonitoringCore:
         self._kn_q = np.array(kn_q, np.int64)
         self._inertia = np.array([m.inertia for m in self.modules], np.float64)
         self._lam = np.array([m.rls.forgetting_factor for m in self.modules], np.float64)
+        comp_mod, comp_hoff, comp_q, comp_slot, comp_c = [], [], [], [], []
+        for m in self.modules:
+            if m.comp is None:
+                comp_mod.append(-1)
+                comp_hoff.append(0)
+                continue
+            q_bear, q_mz, cx, cy = m.comp
+            comp_mod.append(len(comp_q))
+            comp_hoff.append(m.comp_off)
+            comp_q.extend([int(q) for q in q_bear] + [int(q_mz)])
+            comp_slot.extend([int(k) for k in m.slots] + [2])
+            comp_c.extend([float(c) for c in cx] + [float(cy)])
+        self._comp_tabs = (np.array(comp_mod, np.int64), np.array(comp_hoff, np.int64), np.array(comp_q, np.int64),
+                           np.array(comp_slot, np.int64), np.array(comp_c, np.float64))
+        self._comp_k = np.array([0.5 * self.fs_hz, self.fs_hz * self.fs_hz])
         self._ctr = np.zeros(ck.K_N, np.int64)
         self._ctr[ck.K_SETTLE] = self.settle_ticks
         self._ctr[ck.K_GAP] = self.gap_ticks
@@ -394,7 +435,8 @@ class MonitoringCore:
             self._gsos, self._gsos_state, self._gfo_state,
             self._ctr, self._since_bad_a, self._gap_run_a, self._need_bus, self._col_idx, self._tab,
             self._par_q, self._par_scale, self._kn_q, self._inertia, self._lam,
-            self._known_flat, self._rls_flat, self._cw, self._work, self._used)
+            self._known_flat, self._rls_flat, self._cw, self._work, self._used,
+            *self._comp_tabs, self._comp_flat, self._comp_k)
         if code < 0:
             raise RuntimeError(f"fused core kernel: an estimator refused the block (code {code})")
         if restart:
@@ -517,6 +559,7 @@ class MonitoringCore:
         filled, bad = self._fill(values)
         if reset or not self._started:
             self.front.reset(filled[0])
+            self._comp_flat[...] = 0.0
             self._since_reset = 0
             self._started = True
         s = self.front.process(filled)
@@ -526,8 +569,11 @@ class MonitoringCore:
             for k, (where, q) in enumerate(m.slot_index):
                 if where.size:
                     X[:, where] = s[k][:, q]
-            X *= m.scale
-            Y = m.inertia * s[2][:, m.q_out]
+            if m.comp is not None:
+                X, Y = self._compliant_xy(m, s, X)
+            else:
+                X *= m.scale
+                Y = m.inertia * s[2][:, m.q_out]
             wb = w[m.key]
             if isinstance(m.rls, TrackingRLS):
                 before = m.rls.n_updates_total
@@ -552,6 +598,38 @@ class MonitoringCore:
                     m.known_acc[k] = disc * m.known_acc[k] + xk @ wx
         self.sample_index = int(sample_index[-1])
         self.n_ticks += n
+
+    def _compliant_xy(self, m: ModuleRuntime, s, Xraw):
+        """Regressors and output of a module with bearing compliance (modules.bearing_compliance_terms):
+
+            Y = I A2[y] + cy D1^2[a_z],   X_j = theta_ref_j (A2[x_j] + cx_j x_j'')
+
+        y, x_j, a_z the chain's slots (output, columns, the motor's vertical acceleration), x_j''
+        the second derivative of column j's row: A2[slot 2] for a displacement column, A D1[slot 2]
+        for a velocity column, a_z'' = D1^2[slot 2] (slot k = T^(2-k) H[a]). A = (1 + z^-1)/2 and
+        D1 = (1 - z^-1)/dt = S A (S the bilinear differentiator, exact), so A2 = A^2 is one more
+        common filter of the whole module and no differentiator sees a pole at Nyquist. Updates
+        the module's two-tick history in place (the fused kernel's twin)."""
+        q_bear, q_mz, cx, cy = m.comp
+        n, n_p = Xraw.shape
+        R = np.empty((n + 2, 2 * n_p + 2))
+        R[0] = m.comp_hist[1]
+        R[1] = m.comp_hist[0]
+        R[2:, :n_p] = Xraw
+        R[2:, n_p] = s[2][:, m.q_out]
+        R[2:, n_p + 1:2 * n_p + 1] = s[2][:, q_bear]
+        R[2:, 2 * n_p + 1] = s[2][:, q_mz]
+        x0, x1, x2 = R[2:], R[1:-1], R[:-2]
+        a2 = (0.25 * x0 + 0.5 * x1) + 0.25 * x2
+        hd, fs2 = 0.5 * self.fs_hz, self.fs_hz * self.fs_hz
+        b = slice(n_p + 1, 2 * n_p + 1)
+        corr = np.where(m.slots == 0, a2[:, b], (x0[:, b] - x2[:, b]) * hd)
+        X = (a2[:, :n_p] + cx * corr) * m.scale
+        mz = 2 * n_p + 1
+        Y = m.inertia * a2[:, n_p] + cy * (((x0[:, mz] - 2.0 * x1[:, mz]) + x2[:, mz]) * fs2)
+        m.comp_hist[0] = R[-1]
+        m.comp_hist[1] = R[-2]
+        return X, Y
 
     # -- public ------------------------------------------------------------------------------
     def step(self, block: TickBlock) -> None:
@@ -725,6 +803,8 @@ class MonitoringCore:
             "known": {m.key: m.known_acc.copy() for m in self.modules},
             "gap_run": dict(self._gap_run),
         }
+        if self._comp_flat.size:  # only with bearing-compliance modules (layout unchanged without)
+            nested["compliance"] = {m.key: m.comp_hist.copy() for m in self.modules if m.comp is not None}
         if self.plausibility is not None:
             nested["plausibility"] = self.plausibility.state_dict()
         return _flatten(nested)
@@ -744,6 +824,12 @@ class MonitoringCore:
             if acc.shape != m.known_acc.shape:
                 raise ValueError(f"checkpoint known-term state of {m.key} has shape {acc.shape}, expected {m.known_acc.shape}")
             m.known_acc[...] = acc
+        for m in self.modules:
+            if m.comp is not None:
+                h = np.asarray(d.get("compliance", {}).get(m.key, np.zeros(0)), float)
+                if h.shape != m.comp_hist.shape:
+                    raise ValueError(f"checkpoint bearing-compliance state of {m.key} has shape {h.shape}, expected {m.comp_hist.shape}")
+                m.comp_hist[...] = h
         for m in self.modules:
             self._since_bad[m.key] = int(d["since_bad"][m.key])
             self._gap_run[m.key] = int(d["gap_run"][m.key])

@@ -10,6 +10,7 @@
     gravity:     x_i = slot_k(i)(q)_i - (N slot_k(i)(alpha))_i  for the one slot k(i) quantity i needs
     gating:      w = valid buses & no lost channel read & settled & gap settled       (core._weights)
     regressors:  X[t, j] = theta_ref_j x_q(j),  Y = inertia x_out                      (core._run)
+                 (a module with bearing compliance: A^2 / D1 of its slots, core._compliant_xy)
     RLS:         rls_update_slice per module; known-term sums r += sum w lam^after x_known x
 
 Each stage keeps the arithmetic (operation order) of its reference kernel, so the fused path
@@ -160,7 +161,8 @@ def core_block(values, valid, reset, hold,
                m_ptr, m_col, m_dat, a_ptr, a_col, a_dat, g_ptr, g_col, g_dat, qslot,
                sos, zi, sos_state, integ, hp, fo_state, gsos, gsos_state, gfo_state,
                ctr, since_bad, gap_run, need_bus, col_idx, tab, par_q, par_scale, kn_q, inertia, lam,
-               known_acc, rls_flat, cw, work, used):
+               known_acc, rls_flat, cw, work, used,
+               comp_mod, comp_hoff, comp_q, comp_slot, comp_c, comp_hist, comp_k):
     """One block through the whole channel pipeline, all state in place (see module docstring).
 
     values (n, n_ch) SI with NaN = lost; valid (n, n_bus) bool; reset: restart the filters in
@@ -173,7 +175,11 @@ def core_block(values, valid, reset, hold,
     par_q/par_scale the modules' regressor quantities and scales, kn_q their known terms;
     inertia, lam (n_mod,); known_acc flat (sum n_k n_p); rls_flat packed RLS states at
     tab[m, T_RLS_OFF]; cw (>= 2 n) and work (:func:`workspace_len`) scratch. used (n_mod,)
-    receives the ticks each RLS used. Returns 0 (or the first negative RLS code)."""
+    receives the ticks each RLS used. Bearing compliance (core._compliant_xy): comp_mod (n_mod,) the
+    module's offset into comp_q/comp_slot/comp_c (-1: none), entries n_p column rows (second
+    derivatives; slot of the column, cx) then the motor's vertical acceleration (cy); comp_hoff
+    (n_mod,) offset of its (2, 2 n_p + 2) history in comp_hist; comp_k = (fs/2, fs^2). Returns 0 (or
+    the first negative RLS code)."""
     n, n_ch = values.shape
     n_bus = valid.shape[1]
     n_q = qslot.shape[0]
@@ -239,6 +245,7 @@ def core_block(values, valid, reset, hold,
                 sos_state[s, r, 0] = zi[s, 0] * x0
                 sos_state[s, r, 1] = zi[s, 1] * x0
         fo_state[...] = 0.0
+        comp_hist[...] = 0.0
         gsos_state[...] = 0.0
         gfo_state[...] = 0.0
         ctr[K_SINCE_RESET] = 0
@@ -305,13 +312,53 @@ def core_block(values, valid, reset, hold,
             k0 = tab[m, T_KN_OFF]
             im = inertia[m]
             qo = tab[m, T_QOUT]
-            for i in range(m_t):
-                t = t0 + i
-                for j in range(n_p):
-                    X[t, j] = xT[par_q[p0 + j], i] * par_scale[p0 + j]
-                Y[t] = im * xT[qo, i]
-                for j in range(n_k):
-                    K[t, j] = xT[kn_q[k0 + j], i]
+            cm = comp_mod[m]
+            if cm < 0:
+                for i in range(m_t):
+                    t = t0 + i
+                    for j in range(n_p):
+                        X[t, j] = xT[par_q[p0 + j], i] * par_scale[p0 + j]
+                    Y[t] = im * xT[qo, i]
+                    for j in range(n_k):
+                        K[t, j] = xT[kn_q[k0 + j], i]
+            else:
+                nr = 2 * n_p + 2
+                h0 = comp_hist[comp_hoff[m]:comp_hoff[m] + nr]  # t-1
+                h1 = comp_hist[comp_hoff[m] + nr:comp_hoff[m] + 2 * nr]  # t-2
+                hd = comp_k[0]
+                fs2 = comp_k[1]
+                for i in range(m_t):
+                    t = t0 + i
+                    for j in range(n_p):
+                        x0 = xT[par_q[p0 + j], i]
+                        x1 = h0[j]
+                        x2 = h1[j]
+                        a2 = (0.25 * x0 + 0.5 * x1) + 0.25 * x2
+                        b0 = xT[comp_q[cm + j], i]
+                        b1 = h0[n_p + 1 + j]
+                        b2 = h1[n_p + 1 + j]
+                        if comp_slot[cm + j] == 0:
+                            corr = (0.25 * b0 + 0.5 * b1) + 0.25 * b2
+                        else:
+                            corr = (b0 - b2) * hd
+                        X[t, j] = (a2 + comp_c[cm + j] * corr) * par_scale[p0 + j]
+                        h1[j] = x1
+                        h0[j] = x0
+                        h1[n_p + 1 + j] = b1
+                        h0[n_p + 1 + j] = b0
+                    y0 = xT[qo, i]
+                    y1 = h0[n_p]
+                    y2 = h1[n_p]
+                    z0 = xT[comp_q[cm + n_p], i]
+                    z1 = h0[nr - 1]
+                    z2 = h1[nr - 1]
+                    Y[t] = im * ((0.25 * y0 + 0.5 * y1) + 0.25 * y2) + comp_c[cm + n_p] * (((z0 - 2.0 * z1) + z2) * fs2)
+                    h1[n_p] = y1
+                    h0[n_p] = y0
+                    h1[nr - 1] = z1
+                    h0[nr - 1] = z0
+                    for j in range(n_k):
+                        K[t, j] = xT[kn_q[k0 + j], i]
     _from_local(zs, sos_state)
     _from_local(fo, fo_state)
     if gravity:

@@ -142,7 +142,9 @@ class ModuleSpec:
     """``output_body`` the body whose balance the module writes (``bogie_frame``, or a per-axle body
     such as ``traction_motor`` with ``output_axle_slot`` 1..3); ``about`` the moment reference of a
     rotation: ``cg`` (the body's centre of gravity) or ``axle`` (the centre of its axle, the hinge
-    line of a nose-suspended motor), see :func:`output_weights`."""
+    line of a nose-suspended motor), see :func:`output_weights`. ``bearing_compliance`` (key
+    ``bearing_compliance``, default true for ``about: axle``): the channel path models the motor
+    bearings' flexibility with their configured stiffness (:func:`bearing_compliance_terms`)."""
 
     name: str
     output_dof: str  # one of DOFS, of the output body
@@ -152,6 +154,7 @@ class ModuleSpec:
     output_body: str = "bogie_frame"
     output_axle_slot: int = 0  # 0: a per-bogie body (the frame)
     about: str = "cg"  # "cg" | "axle"
+    bearing_compliance: bool = False  # see :func:`bearing_compliance_terms` (``about: axle`` only)
 
     @property
     def inertia_index(self) -> int | None:
@@ -287,6 +290,57 @@ def output_weights(vehicle: Vehicle, bogie: str, spec: ModuleSpec) -> tuple[str,
     perp2 = sum(r[i] ** 2 for i in range(3) if i != k)
     inertia = float(body.inertia_kg_m2[k] + body.mass_kg * perp2)
     return name, tuple(x / inertia for x in w), inertia
+
+
+def bearing_compliance_terms(vehicle: Vehicle, bogie: str, spec: ModuleSpec):
+    """(motor body, c_axle, k_bearings, m_motor, levers) of a module about a motor's axle whose
+    bearings (``RIGID_KINDS`` elements on the motor, vertical stiffness summed: k_b) are not rigid.
+
+    The sensors give the motor's motion at the axle line from the wheelset (bearings rigid); the
+    bearings deflect by delta = -(m a_cg,z + F)/k_b (the motor's vertical balance, F = sum_j theta_j
+    X_j / g_j the parameters' vertical force, g_j their lever), which the output misses by c_axle
+    delta'' (c_axle: the output's weight on the motor's z at the axle line with the link end's z
+    held, -m dx - I_axle/lm on a cg behind the axle). Moved into the regression (exact in theta):
+
+        Y - (c_axle m / k_b) a_cg,z'' = sum_j theta_j (X_j + c_axle / (k_b g_j) X_j'')
+
+    Raises ValueError when the module is not about a motor's axle, has no bearings or its
+    parameters are not single-lever vertical elements on the motor."""
+    if spec.about != "axle" or not spec.output_axle_slot:
+        raise ValueError(f"bearing_compliance needs a module about a motor's axle (module {spec.name})")
+    if spec.known:
+        raise ValueError("bearing_compliance does not take known terms (set bearing_compliance: false)")
+    name = output_body_name(vehicle, bogie, spec)
+    body = vehicle.bodies[name]
+    bearings = [e for e in vehicle.elements if e.kind in ("motor_bearing",) and name in (e.body_a, e.body_b)]
+    kb = sum(e.stiffness_n_per_m[element_component(e, "z")] for e in bearings if e.stiffness_n_per_m)
+    if not bearings or not kb > 0:
+        raise ValueError(f"{name} has no motor_bearing elements with a vertical stiffness")
+    k = _AXIS_OF_ROTATION.get(spec.output_dof)
+    if k != 1:
+        raise ValueError(f"bearing_compliance needs the motor's pitch balance (got dof {spec.output_dof!r})")
+    ref = reference_point(vehicle, bogie, spec)
+    _, w, inertia = output_weights(vehicle, bogie, spec)
+    levers, xn = [], None
+    for p in spec.parameters:
+        els = parameter_elements(vehicle, bogie, p)
+        gs = set()
+        for e in els:
+            u = element_direction(e, p.direction)
+            if p.direction != "z":
+                raise ValueError(f"bearing_compliance: {e.id} must act along z (got {p.direction!r})")
+            gs.add(round(module_lever(vehicle, bogie, spec, e, u), 12))
+            xn = frame_side(e)[3][0]
+        if len(gs) != 1:
+            raise ValueError(f"bearing_compliance: {p.name} elements have different levers {sorted(gs)}")
+        levers.append(gs.pop())
+    # z_p = z_cg - (x_p - x_cg) pitch: with z at the link end (xn) held, d(z_cg)/d(z_axle) and
+    # d(pitch)/d(z_axle) give the output's weight on the axle line's z
+    xa, xc = ref[0], body.cg_m[0]
+    dpitch = 1.0 / (xn - xa)
+    dz = 1.0 + (xa - xc) * dpitch
+    c_axle = inertia * (w[2] * dz + w[4] * dpitch)
+    return name, float(c_axle), float(kb), float(body.mass_kg), tuple(float(g) for g in levers)
 
 
 def parameter_elements(vehicle: Vehicle, bogie: str, p: ParameterSpec) -> tuple[Element, ...]:
@@ -493,8 +547,18 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
                 except KeyError as e:
                     ks.error("positions", f"no such element {e.args[0]} (kind {kt.kind!r}, positions {list(kt.positions)})")
             known.append(kt)
+        compliance = ms.bool("bearing_compliance", about == "axle")
+        if compliance is True and about != "axle":
+            ms.error("bearing_compliance", f"needs output.about: axle (a motor's moment balance) (got {compliance!r})")
+            compliance = False
         ms.reject_unknown()
-        modules.append(ModuleSpec(mname, dof, tuple(params), enabled, tuple(known), body, slot, about))
+        spec_full = ModuleSpec(mname, dof, tuple(params), enabled, tuple(known), body, slot, about, bool(compliance))
+        if spec_full.bearing_compliance and params and all(p.kind and p.positions for p in params):
+            try:
+                bearing_compliance_terms(vehicle, bogie, spec_full)
+            except (ValueError, KeyError) as e:
+                ms.error("bearing_compliance", f"{e} (got {compliance!r})")
+        modules.append(spec_full)
     names = {m.name: m for m in modules}
     for mi, m in enumerate(modules):
         for ki, kt in enumerate(m.known):

@@ -90,6 +90,8 @@ def entries(report: dict) -> dict:
 
 # the per-motor nose-link modules are shipped off; the table reports them switched on
 MOTOR_LINK_ON = {f"modules.motor_link_{i}.enabled": True for i in (1, 2, 3)}
+# the same with the motor bearings taken as rigid (the core before the bearing-compliance terms)
+MOTOR_LINK_RIGID = {**MOTOR_LINK_ON, **{f"modules.motor_link_{i}.bearing_compliance": False for i in (1, 2, 3)}}
 
 # analysed variants: (report key, layout, with the run's commissioning record)
 VARIANTS = (("recommended", "recommended", False), ("recommended cal", "recommended", True),
@@ -186,6 +188,9 @@ def run(work: Path, duration_s: float | None, reuse: bool, draws: int = 0) -> di
         case["motor_link"] = {
             "rec cal": analyze(d / "channels.npz", config_for("recommended", d / "commissioning.yaml", MOTOR_LINK_ON),
                                truth, progress=False)[0],
+            "rec cal rigid": analyze(d / "channels.npz",
+                                     config_for("recommended", d / "commissioning.yaml", MOTOR_LINK_RIGID),
+                                     truth, progress=False)[0],
             "truth": truth_drive(d, config_for("recommended", None, MOTOR_LINK_ON), truth_json=truth)[0]}
         results["cases"][label] = case
     results["extra"] = {}
@@ -345,14 +350,16 @@ def motor_link_lines(results: dict, summary: dict) -> list[str]:
     lines = ["#### Per-motor nose-link modules (off by default; recommended layout with the record, informational)",
              "",
              "error_pct of single Kmz/Cmz from the 22-parameter `vertical` module and from the per-motor "
-             "`motor_link_N` modules (README \"Estimation core\"); *motor truth* = the motor modules ground-truth-driven.",
+             "`motor_link_N` modules (README \"Estimation core\"; *motor*: with the bearing-compliance terms, "
+             "*motor rigid*: `bearing_compliance: false`, bearings taken as rigid); *motor truth* = the motor "
+             "modules ground-truth-driven.",
              ""]
     head = ["bogie", "parameter"]
     for label in cases:
-        head += [f"{label}: vertical", f"{label}: motor", f"{label}: motor truth"]
+        head += [f"{label}: vertical", f"{label}: motor", f"{label}: motor rigid", f"{label}: motor truth"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
-    counts = {label: {"vertical": [0, 0], "motor": [0, 0]} for label in cases}
+    counts = {label: {"vertical": [0, 0], "motor": [0, 0], "motor rigid": [0, 0]} for label in cases}
     summary["motor_link"] = {label: {"rows": []} for label in cases}
     for b in ("A", "B"):
         for kind in ("Kmz", "Cmz"):
@@ -362,21 +369,24 @@ def motor_link_lines(results: dict, summary: dict) -> list[str]:
                 for label, case in cases.items():
                     vert = entries(case["reports"]["recommended cal"]).get((b, "vertical", name), {}).get("error_pct")
                     mot = entries(case["motor_link"]["rec cal"]).get((b, f"motor_link_{i}", name), {}).get("error_pct")
+                    rig = entries(case["motor_link"].get("rec cal rigid", {"bogies": {}})).get(
+                        (b, f"motor_link_{i}", name), {}).get("error_pct")
                     tru = entries(case["motor_link"]["truth"]).get((b, f"motor_link_{i}", name), {}).get("error_pct")
                     vt = entries(case["reports"]["truth"]).get((b, "vertical", name), {}).get("error_pct")
                     fault = label == "paper-fault-case"
-                    for what, val, ref in (("vertical", vert, vt), ("motor", mot, tru)):
+                    for what, val, ref in (("vertical", vert, vt), ("motor", mot, tru), ("motor rigid", rig, tru)):
                         if val is None:
                             continue
                         judged = val - ref if (fault and ref is not None) else val
                         counts[label][what][0 if abs(judged) <= 3.0 else 1] += 1
                     summary["motor_link"][label]["rows"].append(
-                        {"bogie": b, "name": name, "vertical": vert, "motor": mot, "motor_truth": tru})
-                    cells += [_fmt(vert), _fmt(mot), _fmt(tru)]
+                        {"bogie": b, "name": name, "vertical": vert, "motor": mot, "motor_rigid": rig, "motor_truth": tru})
+                    cells += [_fmt(vert), _fmt(mot), _fmt(rig), _fmt(tru)]
                 lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Within ±3 %: " + "; ".join(
-        f"{label}: vertical {c['vertical'][0]}/{sum(c['vertical'])}, motor {c['motor'][0]}/{sum(c['motor'])}"
+        f"{label}: vertical {c['vertical'][0]}/{sum(c['vertical'])}, motor {c['motor'][0]}/{sum(c['motor'])}, "
+        f"motor rigid {c['motor rigid'][0]}/{sum(c['motor rigid'])}"
         for label, c in counts.items()) + ".")
     lines.append("")
     for label, c in counts.items():

@@ -10,9 +10,11 @@ axle (README "Estimation core", per-motor modules)
 
     Y = I_axle (w . a_motor) = -lm (Kmz Dmz + Cmz Vmz)
 
-is fitted twice: *rigid* (the motor's motion at the axle taken from the wheelset, as the core does),
-and *compliant*: the bearing deflection from the motor's vertical balance with the configured
-bearing stiffness and nominal link values,
+is fitted twice: *rigid* (the motor's motion at the axle taken from the wheelset, as the core with
+``bearing_compliance: false``), and *compliant*: the bearing deflection from the motor's vertical
+balance with the configured bearing stiffness and nominal link values (the prototype of the core's
+``bearing_compliance`` terms, which move the same correction into the regression exactly, without
+nominal values: :func:`locomon_edge.modules.bearing_compliance_terms`),
 
     delta = -(m a_cg,z + F_link) / k_bearings,   Y += c_axle * delta'',   c_axle = -m dx_cg - I_axle / lm
 

@@ -112,6 +112,25 @@ def test_fused_kernel_equals_the_staged_pipeline_in_other_configurations(channel
     assert any(m.known_acc.any() for m in cores[1].modules)
 
 
+@pytest.mark.parametrize("overrides", [{}, {"signal_chain.derivative_form": False}])
+def test_fused_kernel_equals_the_staged_pipeline_with_bearing_compliance(channels, overrides):
+    """The motor modules' bearing-compliance terms (two-tick history across any block split and a
+    restart mid-stream) are the same in both engines; their history is part of the state."""
+    on = {f"modules.motor_link_{i}.enabled": True for i in (1, 2, 3)}
+    cfg = load_config(None, {"sensors.layout": "recommended", "estimator.min_used_s": 1.0, **on, **overrides})
+    vals, valid = disturbed(channels)
+    cores = []
+    for fused in (False, True):
+        core = MonitoringCore(cfg, fused=fused)
+        for blk in stream(vals, valid, [1, 7, 200, 33, 10], reset_at=(2216,)):
+            core.step(blk)
+        cores.append(core)
+    sa, sb = state(cores[0]), state(cores[1])
+    assert sum(k.startswith("compliance/") for k in sa) == 6
+    assert all(np.any(sa[k] != 0.0) for k in sa if k.startswith("compliance/"))
+    assert_states_close(sa, sb)
+
+
 def test_tracking_estimators_take_the_staged_path():
     cfg = load_config(None, {"sensors.layout": "recommended", "estimator.tracking.enabled": True})
     assert not MonitoringCore(cfg).fused

@@ -11,7 +11,7 @@ import pytest
 from locomon_edge.config import DEFAULT_CONFIG, ConfigError, load_config, load_yaml, parse_config
 from locomon_edge.core import MonitoringCore
 from locomon_edge.kinematics import _rigid_rows
-from locomon_edge.modules import element_direction, module_lever, output_weights, parameter_elements
+from locomon_edge.modules import bearing_compliance_terms, element_direction, module_lever, output_weights, parameter_elements
 
 from .test_core import cfg, channels  # noqa: F401  (fixtures: 8 s of rigid-body motion as channel values)
 from .test_core_kernel import assert_states_close, disturbed, state, stream
@@ -74,6 +74,8 @@ def test_moment_about_the_axle_from_the_vehicle_geometry():
         (lambda m: m["output"].pop("axle_slot"), "modules.motor_link_2.output.axle_slot"),
         (lambda m: m["output"].update(about="nose"), "modules.motor_link_2.output.about"),
         (lambda m: m["output"].update(body="carbody"), "modules.motor_link_2.output.body"),
+        (lambda m: m.update(bearing_compliance="yes"), "modules.motor_link_2.bearing_compliance"),
+        (lambda m: m["output"].update(dof="z"), "modules.motor_link_2.bearing_compliance"),
     ],
 )
 def test_a_wrong_motor_module_names_its_key(raw, edit, expect):
@@ -91,7 +93,8 @@ def test_the_motor_pitch_is_completed_through_its_bearings_and_nothing_else_chan
     observed afterwards); every other quantity row is used exactly as given."""
     core = MonitoringCore(load_config(None, {**ON, "sensors.layout": layout}))
     changed = {n for n, a, b in zip(core.quantity_names, core.functionals, core.kin.C) if not np.array_equal(a, b)}
-    assert changed == {f"{b}.motor_link_{i}.output" for b in "AB" for i in (1, 2, 3)}
+    # (and the bearing-compliance rows of the motor's vertical acceleration at its cg)
+    assert changed == {f"{b}.motor_link_{i}.{row}" for b in "AB" for i in (1, 2, 3) for row in ("output", "bearing.motor_z")}
     obs = {q.name: q for q in core.kin.quantities}
     for name in changed:
         assert obs[name].observed_fraction == pytest.approx(1.0) and not obs[name].unobserved_dofs
@@ -107,6 +110,69 @@ def test_the_motor_pitch_is_completed_through_its_bearings_and_nothing_else_chan
     base = MonitoringCore(load_config(None, {"sensors.layout": layout}))
     for n, row in zip(base.quantity_names, base.kin.M):
         assert np.array_equal(row, core.kin.M[core.quantity_names.index(n)]), n
+
+
+def test_bearing_compliance_on_a_frame_module_names_its_key(raw):
+    data = copy.deepcopy(raw)
+    data["modules"]["vertical"]["bearing_compliance"] = True
+    with pytest.raises(ConfigError) as info:
+        parse_config(data, DEFAULT_CONFIG)
+    assert "modules.vertical.bearing_compliance" in str(info.value)
+
+
+def test_bearing_compliance_terms_from_the_configured_bearings():
+    """c_axle = -m dx - I_axle / lm (the output's weight on the motor's z at the axle line, link end
+    held), k_b = the motor's bearings' summed vertical stiffness, the link levers -lm; default on."""
+    cfg = load_config(None, ON)
+    v = cfg.vehicle
+    for bogie in ("A", "B"):
+        for i, axle in enumerate(v.bogie(bogie).axles, start=1):
+            spec = cfg.modules.module(f"motor_link_{i}")
+            assert spec.bearing_compliance
+            motor, c_axle, kb, mass, levers = bearing_compliance_terms(v, bogie, spec)
+            m = v.bodies[motor]
+            ws = v.bodies[f"{bogie}.wheelset_{axle}"]
+            (e,) = parameter_elements(v, bogie, spec.parameters[0])
+            lm = abs(e.point_a_m[0] - ws.cg_m[0])
+            _, _, inertia = output_weights(v, bogie, spec)
+            assert c_axle == pytest.approx(-m.mass_kg * (m.cg_m[0] - ws.cg_m[0]) - inertia / lm)
+            bearings = [b for b in v.elements if b.kind == "motor_bearing" and motor in (b.body_a, b.body_b)]
+            assert len(bearings) == 2 and kb == pytest.approx(sum(b.stiffness_n_per_m[2] for b in bearings))
+            assert mass == m.mass_kg and levers == pytest.approx((-lm, -lm))
+
+
+def test_bearing_compliance_changes_only_the_motor_modules_and_checkpoints(channels):  # noqa: F811
+    """Rigid (bearing_compliance: false) and compliant cores give the same estimates for every other
+    module; the compliant one checkpoints its two-tick history (and only it), and a core restored
+    from a mid-stream checkpoint ends where the uninterrupted one does, in either engine."""
+    base = {**ON, "sensors.layout": "recommended", "estimator.min_used_s": 1.0}
+    rigid = load_config(None, {**base, **{f"modules.motor_link_{i}.bearing_compliance": False for i in (1, 2, 3)}})
+    comp = load_config(None, base)
+    vals, valid = disturbed(channels)
+    blocks = list(stream(vals, valid, [97, 300]))
+    cores = {}
+    for name, cfg in (("rigid", rigid), ("comp", comp)):
+        core = MonitoringCore(cfg)
+        for blk in blocks:
+            core.step(blk)
+        cores[name] = core
+    er = {(e.bogie, e.module, e.name): e.estimate for e in cores["rigid"].estimates()}
+    ec = {(e.bogie, e.module, e.name): e.estimate for e in cores["comp"].estimates()}
+    assert er.keys() == ec.keys()
+    diff = {k for k in er if er[k] != ec[k]}
+    assert diff and all(k[1].startswith("motor_link") for k in diff)
+    assert not any(k.startswith("compliance/") for k in cores["rigid"].state_dict())
+    assert sum(k.startswith("compliance/") for k in cores["comp"].state_dict()) == 6
+    half = len(blocks) // 2
+    for fused_a, fused_b in ((True, False), (False, True)):
+        a = MonitoringCore(comp, fused=fused_a)
+        for blk in blocks[:half]:
+            a.step(blk)
+        b = MonitoringCore(comp, fused=fused_b)
+        b.load_state_dict(a.state_dict())
+        for blk in blocks[half:]:
+            b.step(blk)
+        assert_states_close(state(b), state(cores["comp"]))
 
 
 def test_each_motor_module_identifies_its_two_link_parameters():
@@ -200,18 +266,27 @@ def test_ground_truth_drive_of_the_motor_modules(failed_link_run):
 
 @pytest.mark.slow
 def test_a_failed_nose_link_damper_reads_near_zero_on_its_own_motor(failed_link_run):
-    """Sensors (default errors) + the run's commissioning record: the failed link's Cmz below 0.2 of
-    nominal, every healthy one between 0.9 and 1.3 (the rigid-bearing completion reads them high)."""
+    """Sensors (default errors) + the run's commissioning record, 25 s at 110 km/h: with the bearing
+    compliance terms (the default of a module about the axle) every healthy Kmz within 1 % and Cmz
+    within 4 % of the simulated value, the failed link's Cmz below 0.05 of nominal; with the bearings
+    taken as rigid (``bearing_compliance: false``) the healthy Cmz read high (the worst > 8 %)."""
     from locomon_edge.analyze import analyze, load_truth
 
-    cfg = load_config(None, {**ON, "commissioning.file": str((failed_link_run / "commissioning.yaml").resolve())})
-    rep, _, _ = analyze(failed_link_run / "channels.npz", cfg, load_truth(failed_link_run / "truth.json"), progress=False)
-    e = _entries(rep)
-    for b in "AB":
-        for i in (1, 2, 3):
-            x = e[(b, f"motor_link_{i}", f"Cmz{i}")]
-            ratio = x["estimate"] / x["nominal"]
-            if (b, i) == ("A", 2):
-                assert ratio < 0.2, ratio
-            else:
-                assert 0.9 < ratio < 1.3, (b, i, ratio)
+    errs = {}
+    for comp in (True, False):
+        cfg = load_config(None, {**ON, **{f"modules.motor_link_{i}.bearing_compliance": comp for i in (1, 2, 3)},
+                                 "commissioning.file": str((failed_link_run / "commissioning.yaml").resolve())})
+        rep, _, _ = analyze(failed_link_run / "channels.npz", cfg, load_truth(failed_link_run / "truth.json"), progress=False)
+        e = _entries(rep)
+        errs[comp] = {}
+        for b in "AB":
+            for i in (1, 2, 3):
+                k, c = e[(b, f"motor_link_{i}", f"Kmz{i}")], e[(b, f"motor_link_{i}", f"Cmz{i}")]
+                errs[comp][(b, i)] = (k["error_pct"], c["error_pct"], c["estimate"] / c["nominal"])
+    for (b, i), (ek, ec, ratio) in errs[True].items():
+        assert abs(ek) < 1.0, (b, i, ek)
+        if (b, i) == ("A", 2):
+            assert abs(ratio) < 0.05, ratio
+        else:
+            assert abs(ec) < 4.0, (b, i, ec)
+    assert max(ec for (b, i), (_, ec, _) in errs[False].items() if (b, i) != ("A", 2)) > 8.0, errs[False]

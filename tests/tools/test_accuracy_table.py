@@ -74,15 +74,17 @@ def _motor_report(vert: dict, motor: dict) -> dict:
 def test_motor_link_section_counts_vertical_and_motor_singles_within_3_pct():
     vert = {"Cmz1": -3.6, "Cmz2": 5.1, "Kmz1": 0.5}
     mot = {"Cmz1": 7.0, "Cmz2": 2.0, "Kmz1": 1.8}
+    rigid = {"Cmz1": 9.0, "Cmz2": 4.0, "Kmz1": 2.5}
     zero = {k: 0.0 for k in vert}
     reports = {k: _motor_report(vert, {}) for k, _, _ in VARIANTS}
     reports["truth"] = _motor_report(zero, {})
     case = {"duration_s": 10.0, "reports": reports,
-            "motor_link": {"rec cal": _motor_report({}, mot), "truth": _motor_report({}, {k: 0.5 for k in mot})}}
+            "motor_link": {"rec cal": _motor_report({}, mot), "rec cal rigid": _motor_report({}, rigid),
+                           "truth": _motor_report({}, {k: 0.5 for k in mot})}}
     results = {"cases": {"fault-free": case}, "extra": {},
                "inertia_error": {"mass +2 %": reports["recommended"], "yaw inertia +2 %": reports["recommended"]}}
     table, summary = summarise(results)
     m = summary["motor_link"]["fault-free"]
-    assert m["within_3pct"] == {"vertical": [1, 2], "motor": [2, 1]}
-    assert "| A | Cmz1 | -3.6 | +7.0 | +0.5 |" in table
-    assert "Within ±3 %: fault-free: vertical 1/3, motor 2/3." in table
+    assert m["within_3pct"] == {"vertical": [1, 2], "motor": [2, 1], "motor rigid": [1, 2]}
+    assert "| A | Cmz1 | -3.6 | +7.0 | +9.0 | +0.5 |" in table
+    assert "Within ±3 %: fault-free: vertical 1/3, motor 2/3, motor rigid 1/3." in table
