@@ -401,23 +401,24 @@ modules:
   # Dmz/Vmz the nose's motion relative to the frame at the link [m, m/s], Kmz [N/m], Cmz [N s/m].
   # Each motor's own equation: its link cannot mix with the other two (in `vertical` the three link
   # velocities are nearly dependent near 100 km/h). Needs the motor's mass and pitch inertia.
-  # Off: with one motor accelerometer the motor's motion at the axle comes from the wheelset through
-  # the bearings taken as rigid (200 MN/m), which reads Cmz +2..+17 % high (README "Accuracy"); a
-  # failed link damper still reads ~0.
+  # With one motor accelerometer the motor's motion at the axle comes from the wheelset through the
+  # motor bearings; their compliance (the configured 200 MN/m each) is modelled (bearing_compliance,
+  # default for about: axle): through the sensors Kmz within 0.8 % and Cmz within 2.4 % (README
+  # "Accuracy"; taken as rigid, Cmz read +2..+17 % high); a failed link damper reads ~0.
   motor_link_1:
-    enabled: false
+    enabled: true
     output: {body: traction_motor, axle_slot: 1, dof: pitch, about: axle}
     parameters:
       - {name: Kmz1, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['1'], motion: displacement, direction: z, scale: '0.95', sign: -1}
       - {name: Cmz1, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['1'], motion: velocity, direction: z, scale: '0.95', sign: -1}
   motor_link_2:
-    enabled: false
+    enabled: true
     output: {body: traction_motor, axle_slot: 2, dof: pitch, about: axle}
     parameters:
       - {name: Kmz2, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['2'], motion: displacement, direction: z, scale: '0.95', sign: -1}
       - {name: Cmz2, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['2'], motion: velocity, direction: z, scale: '0.95', sign: -1}
   motor_link_3:
-    enabled: false
+    enabled: true
     output: {body: traction_motor, axle_slot: 3, dof: pitch, about: axle}
     parameters:
       - {name: Kmz3, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['3'], motion: displacement, direction: z, scale: '0.95', sign: -1}

@@ -27,7 +27,7 @@ def recording(tmp_path_factory):
 
 
 def entries(report):
-    return {(b, m, e["name"]): e for b, mods in report["bogies"].items() for m, body in mods.items()
+    return {(b, m, e["name"]): {**e, "module": m} for b, mods in report["bogies"].items() for m, body in mods.items()
             for part in ("parameters", "combinations") for e in body[part]}
 
 
@@ -92,7 +92,8 @@ def test_csv_equals_npz_and_paper_layout_reports_what_it_cannot_see(recording, t
 
 @pytest.mark.slow
 def test_ground_truth_drive_recovers_the_simulated_elements(recording):
-    """The modules on true motions: exact on everything the paper's model represents."""
+    """The modules on true motions: exact on everything the paper's model represents (the per-motor
+    modules, not in the paper, within 1 %: README "Accuracy", *motor truth*)."""
     from truth_drive import truth_drive
 
     rep, _, _ = truth_drive(recording, load_config(), truth_json=load_truth(recording / "truth.json"))
@@ -100,7 +101,8 @@ def test_ground_truth_drive_recovers_the_simulated_elements(recording):
     n = 0
     for x in e.values():
         if x["identifiable"] and x.get("error_pct") is not None:
-            assert abs(x["error_pct"]) < 0.5, (x["name"], x["error_pct"])
+            bound = 1.0 if x["module"].startswith("motor_link_") else 0.5
+            assert abs(x["error_pct"]) < bound, (x["module"], x["name"], x["error_pct"])
             n += 1
     assert n > 60
 

@@ -65,7 +65,10 @@ def test_element_relative_accelerations_exact_where_observed(cfg):
     acc = rng.normal(size=(40, core.index.n))
     q = kin.accelerations(channels_from_motion(cfg.vehicle, acc))
     want = acc @ core.functionals.T
-    full = np.array([qo.observed_fraction > 1 - 1e-9 for qo in kin.quantities])
+    # the per-motor modules' rows take the motor at its axle from the wheelset through the motor
+    # bearings (rigid there): exact only for motion obeying that, checked in test_motor_link_module
+    motor = np.array([".motor_link_" in name for name in core.quantity_names])
+    full = np.array([qo.observed_fraction > 1 - 1e-9 for qo in kin.quantities]) & ~motor
     assert full.sum() >= (60 if cfg.vehicle.layout == "recommended" else 50)
     assert np.allclose(q[:, full], want[:, full], rtol=1e-9, atol=1e-9)
     # the motor link sees the motor only at its sensor (= the link point): observed although the

@@ -117,7 +117,9 @@ def test_rls_recovers_known_parameters_through_the_modules(raw):
         for c in m.ident.combinations:
             w, _ = weights[(m.bogie, m.spec.name, c.name)]
             assert est[(m.bogie, m.spec.name, c.name)].estimate == pytest.approx(w @ th, rel=1e-6, abs=1e-3 * abs(th).max())
-    assert n_checked == 2 * (18 + 5 + 6)
+    # the paper's three modules (18 + 5 + 6 identifiable) and each enabled per-motor module's Kmz, Cmz
+    n_motor = sum(m.spec.about == "axle" for m in core.modules) // 2  # per bogie
+    assert n_checked == 2 * (18 + 5 + 6 + 2 * n_motor)
 
 
 def test_identifiability_finds_the_secondary_spring_twist_and_the_ksx_ksy_combination(raw):

@@ -30,15 +30,16 @@ def _enabled(data):
     return data
 
 
-def test_the_motor_modules_are_shipped_off_and_parse(raw):
+def test_the_motor_modules_are_shipped_on_and_parse(raw):
     cfg = parse_config(copy.deepcopy(raw), DEFAULT_CONFIG)
     mods = {m.name: m for m in cfg.modules.modules}
     for i in (1, 2, 3):
         m = mods[f"motor_link_{i}"]
-        assert not m.enabled
+        assert m.enabled and m.bearing_compliance
         assert (m.output_body, m.output_axle_slot, m.output_dof, m.about) == ("traction_motor", i, "pitch", "axle")
         assert m.names == (f"Kmz{i}", f"Cmz{i}")
-    assert not any(m.key.startswith(("A.motor_link", "B.motor_link")) for m in MonitoringCore(cfg).modules)
+    keys = {m.key for m in MonitoringCore(cfg).modules}
+    assert {f"{b}.motor_link_{i}" for b in "AB" for i in (1, 2, 3)} <= keys
 
 
 def test_moment_about_the_axle_from_the_vehicle_geometry():

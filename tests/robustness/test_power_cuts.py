@@ -151,11 +151,13 @@ def test_sigkill_at_random_moments_then_restart_matches_an_uninterrupted_run(fau
 
 
 OUTBOX_WRITER = """
-import sys, numpy as np
+import sys, time, numpy as np
 from locomon_edge.config import load_config
 from locomon_edge.shell.outbox import Outbox
+# a small pad: the file must stay far below outbox.max_mib (256), or the size cap evicts snapshots by
+# policy, which on a fast machine looked like records lost to the cut
 ob = Outbox(sys.argv[1], load_config().shell.outbox)
-big = "x" * 20000
+big = "x" * 2000
 k = 0
 while True:
     for _ in range(20):
@@ -165,6 +167,7 @@ while True:
             ob.add_raw_window(seq, k, {"k": k}, {"counts": np.full((2000, 8), k % 30000, np.int16)})
     ob.flush()
     print(seq, flush=True)  # every record up to seq is on disk
+    time.sleep(0.02)  # about 1000 records a second, as a busy daemon at most
 """
 
 
@@ -222,3 +225,4 @@ def test_outbox_survives_sigkill_mid_write_in_many_trials(tmp_path):
         prev_max, before = max(seqs), set(seqs)
         durable_all |= {s for s in seqs if s <= durable}
     assert len(durable_all) > 100
+    assert db.stat().st_size < 128 * 2**20  # no size-cap eviction can have happened

@@ -66,8 +66,9 @@ def test_report_html_and_figures(depot_db, report, tmp_path):
     out = report
     html = (out / "index.html").read_text()
     pngs = sorted(p.name for p in out.glob("*.png"))
-    assert pngs == sorted(["alarms.png", "health.png"] + [f"trend_{b}_{m}.png" for b in "AB"
-                                                          for m in ("lateral", "vertical", "yaw")])
+    modules = sorted({(e["bogie"], e["module"]) for e in estimate_template(CFG)})
+    assert {m for _, m in modules} >= {"lateral", "vertical", "yaw"}
+    assert pngs == sorted(["alarms.png", "health.png"] + [f"trend_{b}_{m}.png" for b, m in modules])
     for name in pngs:
         assert f"src='{name}'" in html
         assert (out / name).stat().st_size > 5000
