@@ -11,7 +11,7 @@ the run's commissioning record (``commissioning.yaml``, which the simulator writ
 gains and positions its installation's tilt/flip test and survey would give; config key
 ``commissioning.file``), and the ground-truth drive (tools/truth_drive.py) on each run, plus the
 effect of a 2 % error in the configured frame mass and yaw inertia, and the per-motor nose-link
-modules (shipped off) switched on against the vertical module's single Kmz/Cmz. Writes a JSON file and the markdown tables into README.md between the
+modules (shipped on) against the vertical module's single Kmz/Cmz. Writes a JSON file and the markdown tables into README.md between the
 ``<!-- accuracy-table:begin -->`` and ``<!-- accuracy-table:end -->`` markers.
 
 Bounds (issue 3 "Acceptance"): |error_pct| <= 3 for the strong-signal parameters (Kpx, end-axle
@@ -88,7 +88,7 @@ def entries(report: dict) -> dict:
     return out
 
 
-# the per-motor nose-link modules are shipped off; the table reports them switched on
+# the per-motor nose-link modules are shipped on; kept explicit so the table does not depend on the default
 MOTOR_LINK_ON = {f"modules.motor_link_{i}.enabled": True for i in (1, 2, 3)}
 # the same with the motor bearings taken as rigid (the core before the bearing-compliance terms)
 MOTOR_LINK_RIGID = {**MOTOR_LINK_ON, **{f"modules.motor_link_{i}.bearing_compliance": False for i in (1, 2, 3)}}
@@ -184,7 +184,7 @@ def run(work: Path, duration_s: float | None, reuse: bool, draws: int = 0) -> di
                         vals.setdefault(f"{b}.{m}.{name}", []).append(e["estimate"])
                 case["systematic"][key] = {k: float(np.std(v, ddof=1)) for k, v in vals.items()}
             results["timing_s"][f"systematic {label} ({draws} draws)"] = time.perf_counter() - t0
-        # the per-motor nose-link modules (off by default): recommended layout with the record, and truth
+        # the per-motor nose-link modules: recommended layout with the record, and truth
         case["motor_link"] = {
             "rec cal": analyze(d / "channels.npz", config_for("recommended", d / "commissioning.yaml", MOTOR_LINK_ON),
                                truth, progress=False)[0],
@@ -347,7 +347,7 @@ def motor_link_lines(results: dict, summary: dict) -> list[str]:
     cases = {k: c for k, c in results["cases"].items() if "motor_link" in c}
     if not cases:
         return []
-    lines = ["#### Per-motor nose-link modules (off by default; recommended layout with the record, informational)",
+    lines = ["#### Per-motor nose-link modules (on by default; recommended layout with the record)",
              "",
              "error_pct of single Kmz/Cmz from the 22-parameter `vertical` module and from the per-motor "
              "`motor_link_N` modules (README \"Estimation core\"; *motor*: with the bearing-compliance terms, "
