@@ -43,6 +43,24 @@ CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
 """
 
 
+def _malloc_trim() -> None:
+    """Hand freed heap memory back to the OS (glibc): a raw window's npz compression on the writer
+    thread left ~19 MiB resident in that thread's malloc arena after it was freed."""
+    global _TRIM
+    if _TRIM is None:
+        try:
+            import ctypes
+
+            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):  # not glibc
+            _TRIM = False
+    if _TRIM:
+        _TRIM(0)
+
+
+_TRIM = None
+
+
 def _connect(path: Path) -> sqlite3.Connection:
     con = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
     con.execute("PRAGMA journal_mode=WAL")
@@ -174,6 +192,8 @@ class Outbox:
                         self._retention(con, now)
                     except sqlite3.Error as e:
                         log.error("outbox retention failed: %s", e)
+                if any(it[0] == "raw" for it in items):
+                    _malloc_trim()  # the compression's buffers, freed, would stay resident in this thread's arena
                 for w in waiters:
                     w.set()
                 if stop:
