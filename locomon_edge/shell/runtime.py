@@ -27,6 +27,7 @@ from .processing import Processing
 from .sdnotify import Notifier
 
 log = logging.getLogger("locomon_edge.daemon")
+ALARM_PERSIST_TIMEOUT_S = 0.5  # longest an alarm event waits for the outbox's commit before it is published
 
 PAYLOAD_SCHEMA = 1
 
@@ -439,6 +440,11 @@ class Daemon:
                                 utc=self.utc_of(self.processing.sample_index))
         seq = self.outbox.append("alarm", "alarms/events", payload, self.processing.sample_index)
         if self.link is not None:
+            # on disk before anyone hears of it: a power cut between the two must not leave the depot
+            # with an event the outbox lost (the restarted daemon would raise it again). Alarm events
+            # are rare; the wait is one SQLite commit, bounded so a stuck disk cannot stop the cab.
+            if not self.outbox.flush(timeout=ALARM_PERSIST_TIMEOUT_S):
+                log.warning("alarm event %d published before the outbox confirmed it (writer slow)", seq)
             self.link.put("alarms/events", payload)
         if body.get("event") == "raised":
             d = self.shell.daemon
