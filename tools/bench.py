@@ -137,6 +137,19 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def proc_thread_cpu_s(pid: int) -> dict[int, float]:
+    """utime + stime of each thread of a process [s], by thread id (the main thread's id is ``pid``)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:  # the thread ended between listing and reading
+            continue
+        fields = text[text.rindex(")") + 2:].split()
+        out[int(task.name)] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
 def proc_hwm_mib(pid: int) -> float:
     """Peak resident set size (VmHWM) from /proc/<pid>/status [MiB]."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -512,15 +525,19 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
                 raise RuntimeError(f"daemon published no estimate (exit {proc.poll()}): "
                                    f"{proc.stderr.read().decode()[-1500:] if proc.poll() is not None else ''}")
             out["start_to_first_estimate_s"] = first[0] - t0
-            c0, w0 = proc_cpu_s(proc.pid), time.monotonic()
+            c0, w0, th0 = proc_cpu_s(proc.pid), time.monotonic(), proc_thread_cpu_s(proc.pid)
             end = w0 + run_s
             while time.monotonic() < end and proc.poll() is None:
                 time.sleep(0.1)
             if proc.poll() is not None:
                 raise RuntimeError(f"daemon exited early ({proc.returncode}): {proc.stderr.read().decode()[-1500:]}")
-            c1, w1 = proc_cpu_s(proc.pid), time.monotonic()
+            c1, w1, th1 = proc_cpu_s(proc.pid), time.monotonic(), proc_thread_cpu_s(proc.pid)
             out["rss_mib"] = proc_hwm_mib(proc.pid)
             out["daemon_cpu_pct"] = 100.0 * (c1 - c0) / (w1 - w0)
+            # where it goes: the event-loop (main) thread against the outbox writer and Zenoh's threads
+            main = th1.get(proc.pid, 0.0) - th0.get(proc.pid, 0.0)
+            out["daemon_cpu_pct_main_thread"] = 100.0 * main / (w1 - w0)
+            out["daemon_cpu_pct_other_threads"] = out["daemon_cpu_pct"] - out["daemon_cpu_pct_main_thread"]
             out["daemon_window_s"] = w1 - w0
         finally:
             rc = _stop(proc)
@@ -684,6 +701,9 @@ def details(fig: dict) -> list[str]:
                       f"{fig['daemon_path_paced_diagnosis_ms_per_s']:.1f}: {fig['daemon_path_paced_total_cpu_pct']:.1f} % "
                       "(the same work after 10 ms off the CPU, caches cold on this shared VM)"
                       if "daemon_path_paced_total_cpu_pct" in fig else "") + ".")
+    if "daemon_cpu_pct_main_thread" in fig:
+        out.append(f"Live daemon CPU by thread: event-loop (main) thread {fig['daemon_cpu_pct_main_thread']:.1f} %, "
+                   f"other threads (outbox writer, Zenoh) {fig['daemon_cpu_pct_other_threads']:.1f} % of a core.")
     if "core_step_only_x_realtime" in fig:
         out.append(f"Core: step only {fig['core_step_only_x_realtime']:.0f}x real time, one estimates() "
                    f"{fig['core_estimates_ms']:.2f} ms; whole chain {fig['core_us_per_sample']:.1f} us a tick in 200-tick "

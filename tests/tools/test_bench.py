@@ -104,3 +104,30 @@ def test_skip_simulate_skips_everything_that_needs_the_recording(tmp_path):
     for key in bench.TARGETS:
         assert key in fig["not_measured"], key
     assert fig["not_measured"]["simulate_108s_s"].startswith("skipped")
+
+
+def test_thread_cpu_puts_a_busy_worker_outside_the_main_thread():
+    import threading
+    import time
+
+    done = threading.Event()
+
+    def spin_then_wait():
+        end = time.thread_time() + 0.3
+        while time.thread_time() < end:
+            pass
+        done.wait(30)
+
+    before = bench.proc_thread_cpu_s(os.getpid())
+    t = threading.Thread(target=spin_then_wait)
+    t.start()
+    try:
+        deadline = time.monotonic() + 30
+        while bench.proc_thread_cpu_s(os.getpid()).get(t.native_id, 0.0) < 0.25 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        after = bench.proc_thread_cpu_s(os.getpid())
+    finally:
+        done.set()
+        t.join()
+    assert t.native_id not in before and after[t.native_id] >= 0.25
+    assert after[os.getpid()] - before[os.getpid()] < 0.15  # the main thread only polled
