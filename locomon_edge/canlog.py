@@ -134,10 +134,33 @@ def _reader(path: Path):
 def iter_frame_batches(path: str | Path, batch_size: int = 4096) -> Iterator[FrameBatch]:
     """Yield the frames of a .blf, .asc or candump .log recording in file order, ``batch_size``
     frames at a time (the last batch may be shorter). Raises InputError naming the file when it
-    cannot be read; a file truncated mid-object ends the iteration with an InputError too."""
+    cannot be read; a corrupt or truncated file yields the frames read so far, then raises
+    InputError.
+
+    BLF goes through the fast reader :mod:`locomon_edge.blf` (the same frames as python-can's
+    reader, see :func:`iter_frame_batches_python_can`), the text logs through python-can."""
     if batch_size < 1:
         raise ValueError("batch_size must be >= 1")
     path = Path(path)
+    if path.suffix.lower() == ".blf":
+        if not path.is_file():
+            raise InputError(f"{path}: recording not found")
+        from .blf import iter_blf_batches
+
+        yield from iter_blf_batches(path, batch_size)
+    else:
+        yield from _iter_python_can(path, batch_size)
+
+
+def iter_frame_batches_python_can(path: str | Path, batch_size: int = 4096) -> Iterator[FrameBatch]:
+    """:func:`iter_frame_batches` through python-can's readers and :func:`messages_to_batch` (the
+    reference the fast BLF reader is tested against, and the path of .asc and .log files)."""
+    if batch_size < 1:
+        raise ValueError("batch_size must be >= 1")
+    yield from _iter_python_can(Path(path), batch_size)
+
+
+def _iter_python_can(path: Path, batch_size: int) -> Iterator[FrameBatch]:
     reader = _reader(path)
     pending: list = []
     try:
@@ -147,12 +170,12 @@ def iter_frame_batches(path: str | Path, batch_size: int = 4096) -> Iterator[Fra
                 if len(pending) >= batch_size:
                     yield messages_to_batch(pending)
                     pending = []
-        except (ValueError, OSError, EOFError, IndexError) as e:
-            # corrupt container object, bad line: keep what was read, then say what failed
+        except Exception as e:  # noqa: BLE001  corrupt container (zlib.error, BLFParseError, struct.error), bad line
+            # keep what was read, then say what failed
             if pending:
                 yield messages_to_batch(pending)
                 pending = []
-            raise InputError(f"{path}: unreadable recording after the frames read so far: {e}") from e
+            raise InputError(f"{path}: unreadable recording after the frames read so far: {e!r}") from e
         if pending:
             yield messages_to_batch(pending)
     finally:
