@@ -3,7 +3,8 @@
 :class:`SensorMonitor` streams over :class:`~locomon_edge.ticks.TickBlock` values
 (n_ticks, n_channels_all): a numba kernel accumulates per channel, per window of ``window_s``,
 the count of valid samples, NaNs, sum and sum of squares, samples at range, and the longest run
-of an identical value. At each window end the channel is judged (first match wins):
+of an identical value (:func:`accumulate_ticks`, one call per block). At each window end one
+kernel (:func:`judge_window`) judges every channel (first match wins) and debounces:
 
 - ``missing``: NaN share (in frames that arrived) above ``missing_fraction``;
 - ``stuck``: an identical value for ``stuck_s`` or longer;
@@ -93,6 +94,174 @@ def accumulate_block_py(values, valid, range_m_s2, at_range_fraction, acc):
             acc[_MAXRUN, j] = max(acc[_MAXRUN, j], acc[_RUN, j])
 
 
+@njit(cache=True)
+def accumulate_ticks(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_valid, max_ticks):
+    """The per-block step of :class:`SensorMonitor`: :func:`accumulate_block` over ticks
+    ``start`` .. ``start + min(n - start, max_ticks)`` with the frame validity of each channel's
+    bogie (``valid`` (n, n_bogies) bool, ``bogie_col`` (c,) int64), counting the valid ticks per
+    bogie into ``bogie_valid``. ``at_range_m_s2`` (c,) = at_range_fraction x range. Returns the
+    number of ticks taken (a window end stops it)."""
+    n, c = values.shape
+    stop = min(n, start + max_ticks)
+    nb = valid.shape[1]
+    for i in range(start, stop):
+        for b in range(nb):
+            if valid[i, b]:
+                bogie_valid[b] += 1
+        for j in range(c):
+            if not valid[i, bogie_col[j]]:
+                continue
+            x = values[i, j]
+            if x != x:
+                acc[_NAN, j] += 1.0
+                acc[_RUN, j] = 0.0
+                acc[_LAST, j] = np.nan
+                continue
+            acc[_COUNT, j] += 1.0
+            acc[_S1, j] += x
+            acc[_S2, j] += x * x
+            if abs(x) >= at_range_m_s2[j]:
+                acc[_RANGE, j] += 1.0
+            if x == acc[_LAST, j]:
+                acc[_RUN, j] += 1.0
+            else:
+                acc[_RUN, j] = 1.0
+            acc[_LAST, j] = x
+            if acc[_RUN, j] > acc[_MAXRUN, j]:
+                acc[_MAXRUN, j] = acc[_RUN, j]
+    return stop - start
+
+
+def accumulate_ticks_py(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_valid, max_ticks):
+    """Plain-Python twin of :func:`accumulate_ticks` (for tests)."""
+    n = values.shape[0]
+    stop = min(n, start + max_ticks)
+    for i in range(start, stop):
+        bogie_valid += np.asarray(valid[i], dtype=np.int64)
+    cols = np.asarray(valid, dtype=bool)[start:stop][:, bogie_col]
+    # accumulate_block's rule with the range threshold already scaled (fraction 1.0)
+    accumulate_block_py(values[start:stop], cols, at_range_m_s2, 1.0, acc)
+    return stop - start
+
+
+# window conditions as codes: 0 good, -1 no frame arrived (no judgement), k > 0: CONDITIONS[k - 1]
+_NO_FRAME = -1
+
+
+@njit(cache=True)
+def judge_window(acc, fitted, peers, n_peers, baseline_std, has_baseline, missing_fraction, stuck_ticks,
+                 saturated_fraction, dead_std_m_s2, noisy_ratio, raise_windows, clear_windows,
+                 last_std, bad_windows, good_windows, candidate, confirm, clear):
+    """The window end of :class:`SensorMonitor`, in place: ``last_std`` (c,) = the window std where
+    more than one valid sample, else NaN; per fitted channel the condition code (first match wins,
+    see the module docstring; ``peers`` (c, p) int64 padded, ``n_peers`` (c,)), then the debounce of
+    ``bad_windows`` / ``good_windows`` / ``candidate`` codes. Out: ``confirm`` (c,) the code to
+    confirm (0: none), ``clear`` (c,) True where a confirmed fault may be cleared."""
+    c = acc.shape[1]
+    std = np.empty(c)
+    for j in range(c):
+        count = acc[_COUNT, j]
+        if count == 0.0:
+            std[j] = np.nan
+        else:
+            mean = acc[_S1, j] / count
+            v = acc[_S2, j] / count - mean * mean
+            std[j] = math.sqrt(v if v > 0.0 else 0.0) if v == v else np.nan
+        last_std[j] = std[j] if count > 1.0 else np.nan
+    buf = np.empty(max(1, peers.shape[1]))
+    for j in range(c):
+        confirm[j] = 0
+        clear[j] = False
+        if not fitted[j]:
+            continue
+        count, nan = acc[_COUNT, j], acc[_NAN, j]
+        total = count + nan
+        if total == 0.0:
+            continue  # no frame arrived: no judgement this window
+        cond = 0
+        if nan / total > missing_fraction:
+            cond = 1
+        elif acc[_MAXRUN, j] >= stuck_ticks:
+            cond = 2
+        elif count != 0.0 and acc[_RANGE, j] / count > saturated_fraction:
+            cond = 3
+        else:
+            m = 0
+            for k in range(n_peers[j]):
+                s = last_std[peers[j, k]]
+                if np.isfinite(s):
+                    buf[m] = s
+                    m += 1
+            have_ref = has_baseline[j]
+            ref = baseline_std[j]
+            if not have_ref and m >= 2:
+                ref = np.median(buf[:m])
+                have_ref = True
+            if have_ref and std[j] < dead_std_m_s2 and ref > 10 * dead_std_m_s2:
+                cond = 4
+            elif have_ref and ref > 0 and std[j] > noisy_ratio * ref:
+                cond = 5
+        if cond:
+            bad_windows[j] = bad_windows[j] + 1 if cond == candidate[j] else 1
+            candidate[j] = cond
+            good_windows[j] = 0
+            if bad_windows[j] >= raise_windows:
+                confirm[j] = cond
+        else:
+            bad_windows[j] = 0
+            candidate[j] = 0
+            good_windows[j] += 1
+            clear[j] = good_windows[j] >= clear_windows
+
+
+def judge_window_py(acc, fitted, peers, n_peers, baseline_std, has_baseline, missing_fraction, stuck_ticks,
+                    saturated_fraction, dead_std_m_s2, noisy_ratio, raise_windows, clear_windows,
+                    last_std, bad_windows, good_windows, candidate, confirm, clear):
+    """Plain-Python twin of :func:`judge_window` (the numpy form it replaced; for tests)."""
+    a = acc
+    count, nan = a[_COUNT], a[_NAN]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = a[_S1] / count
+        std = np.sqrt(np.maximum(a[_S2] / count - mean * mean, 0.0))
+    last_std[:] = np.where(count > 1, std, np.nan)
+    confirm[:] = 0
+    clear[:] = False
+    for j in range(len(count)):
+        if not fitted[j]:
+            continue
+        total = count[j] + nan[j]
+        if total == 0:
+            continue
+        if nan[j] / total > missing_fraction:
+            cond = 1
+        elif a[_MAXRUN, j] >= stuck_ticks:
+            cond = 2
+        elif count[j] and a[_RANGE, j] / count[j] > saturated_fraction:
+            cond = 3
+        else:
+            cond = 0
+            peer_std = last_std[peers[j, : n_peers[j]]]
+            peer_std = peer_std[np.isfinite(peer_std)]
+            ref = float(baseline_std[j]) if has_baseline[j] else None
+            if ref is None and len(peer_std) >= 2:
+                ref = float(np.median(peer_std))
+            if ref is not None and std[j] < dead_std_m_s2 and ref > 10 * dead_std_m_s2:
+                cond = 4
+            elif ref is not None and ref > 0 and std[j] > noisy_ratio * ref:
+                cond = 5
+        if cond:
+            bad_windows[j] = bad_windows[j] + 1 if cond == candidate[j] else 1
+            candidate[j] = cond
+            good_windows[j] = 0
+            if bad_windows[j] >= raise_windows:
+                confirm[j] = cond
+        else:
+            bad_windows[j] = 0
+            candidate[j] = 0
+            good_windows[j] += 1
+            clear[j] = good_windows[j] >= clear_windows
+
+
 def default_channel_modules(vehicle) -> dict[str, tuple[str, ...]]:
     """channel -> ("<bogie>.<module>", ...) from the channel axis (see module docstring)."""
     return {c.name: tuple(f"{c.bogie}.{m}" for m in MODULES_BY_AXIS.get(c.axis, ())) for c in vehicle.channels}
@@ -155,6 +324,23 @@ class SensorMonitor:
                      dtype=np.int64)
             for j in range(len(self.channels))
         ]
+        # the kernels' plain arrays
+        c = len(self.channels)
+        self._bogie_col = np.ascontiguousarray(self.bogie_col, dtype=np.int64)
+        self._at_range = limits.at_range_fraction * self.range
+        self._n_peers = np.array([len(p) for p in self.peers], dtype=np.int64)
+        self._peers = np.zeros((c, max(1, int(self._n_peers.max(initial=0)))), dtype=np.int64)
+        for j, p in enumerate(self.peers):
+            self._peers[j, : len(p)] = p
+        self._has_baseline = np.array([n in self.baseline_std for n in self.names], dtype=bool)
+        self._baseline = np.array([float(self.baseline_std.get(n, math.nan)) for n in self.names])
+        self._confirm = np.zeros(c, dtype=np.int64)
+        self._clear = np.zeros(c, dtype=bool)
+        self._col = {n: j for j, n in enumerate(self.names)}
+        self._fitted_idx = np.flatnonzero(self.fitted)
+        self._fitted_names = [self.names[j] for j in self._fitted_idx]
+        self._shape = (c,)
+        self._n_bogies = len(self.bogie_names)
         self.reset()
 
     def reset(self) -> None:
@@ -164,27 +350,42 @@ class SensorMonitor:
         self.ticks_in_window = 0
         self.bad_windows = np.zeros(c, dtype=np.int64)
         self.good_windows = np.zeros(c, dtype=np.int64)
-        self.candidate: list[str] = [""] * c
+        self._candidate = np.zeros(c, dtype=np.int64)  # condition code (see judge_window)
         self.confirmed: dict[str, str] = {}
         self.integrator_bad: dict[str, int] = {}
         self.integrator_good: dict[str, int] = {}
         self.last_std = np.full(c, np.nan)
         self.sample_index = 0
         self.bogie_valid = np.zeros(len(self.bogie_names), np.int64)  # valid ticks per bogie this window
+        self._publish()
+
+    @property
+    def candidate(self) -> list[str]:
+        """Per channel, the condition of its current run of bad windows ("" when good)."""
+        return ["" if k <= 0 else CONDITIONS[k - 1] for k in self._candidate.tolist()]
 
     # -- streaming -----------------------------------------------------------------------
     def process(self, block, integrators: Mapping[str, float] | None = None) -> SensorReport:
         """Consume one TickBlock; ``integrators`` maps a name (channel or integrator) to its
-        current magnitude in m. Returns the report (faults confirmed so far)."""
-        values = np.ascontiguousarray(block.values, dtype=np.float64)
+        current magnitude in m. Returns the report (faults confirmed so far).
+
+        Per block this is one kernel call (:func:`accumulate_ticks`); the judgement runs once
+        per window. The report's dicts are shared by every report until the next change of the
+        confirmed faults or window end: treat them as read-only."""
+        values = block.values
+        if values.dtype != np.float64 or not values.flags.c_contiguous:
+            values = np.ascontiguousarray(values, dtype=np.float64)
+        valid = block.valid
+        if valid.dtype != np.bool_ or not valid.flags.c_contiguous:
+            valid = np.ascontiguousarray(valid, dtype=bool)
         n = values.shape[0]
-        valid = np.ascontiguousarray(np.asarray(block.valid, dtype=bool)[:, self.bogie_col])
+        if values.shape[1:] != self._shape or valid.shape != (n, self._n_bogies):
+            raise ValueError(f"sensor monitor: block values {values.shape} / valid {valid.shape}, expected "
+                             f"(n, {self._shape[0]}) / (n, {self._n_bogies})")
         start = 0
         while start < n:
-            take = min(n - start, self.window_ticks - self.ticks_in_window)
-            accumulate_block(values[start : start + take], valid[start : start + take], self.range,
-                             self.limits.at_range_fraction, self.acc)
-            self.bogie_valid += np.asarray(block.valid, dtype=bool)[start : start + take].sum(axis=0)
+            take = accumulate_ticks(values, valid, start, self._bogie_col, self._at_range, self.acc,
+                                    self.bogie_valid, self.window_ticks - self.ticks_in_window)
             self.ticks_in_window += take
             start += take
             if self.ticks_in_window >= self.window_ticks:
@@ -192,66 +393,24 @@ class SensorMonitor:
         if n:
             self.sample_index = int(block.sample_index[-1])
         if integrators:
+            before = dict(self.confirmed)
             self._judge_integrators(integrators)
-        return self.report()
-
-    def _window_conditions(self) -> list[str]:
-        lim = self.limits
-        a = self.acc
-        count, nan = a[_COUNT], a[_NAN]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = a[_S1] / count
-            std = np.sqrt(np.maximum(a[_S2] / count - mean * mean, 0.0))
-        self.last_std = np.where(count > 1, std, np.nan)
-        out = [""] * len(self.channels)
-        for j in range(len(self.channels)):
-            if not self.fitted[j]:
-                continue
-            total = count[j] + nan[j]
-            if total == 0:
-                out[j] = "?"  # no frame arrived: no judgement this window
-                continue
-            if nan[j] / total > lim.missing_fraction:
-                out[j] = "missing"
-                continue
-            if a[_MAXRUN, j] >= self.stuck_ticks:
-                out[j] = "stuck"
-                continue
-            if count[j] and a[_RANGE, j] / count[j] > lim.saturated_fraction:
-                out[j] = "saturated"
-                continue
-            peers = self.peers[j]
-            peer_std = self.last_std[peers] if len(peers) else np.array([])
-            peer_std = peer_std[np.isfinite(peer_std)]
-            ref = self.baseline_std.get(self.names[j])
-            if ref is None and len(peer_std) >= 2:
-                ref = float(np.median(peer_std))
-            if ref is not None and std[j] < lim.dead_std_m_s2 and ref > 10 * lim.dead_std_m_s2:
-                out[j] = "dead"
-                continue
-            if ref is not None and ref > 0 and std[j] > lim.noisy_ratio * ref:
-                out[j] = "noisy"
-        return out
+            if self.confirmed != before:
+                self._publish()
+        return SensorReport(self.sample_index, self._faults, self._dep, self._std)
 
     def _end_window(self) -> None:
-        conds = self._window_conditions()
         lim = self.limits
-        for j, cond in enumerate(conds):
-            name = self.names[j]
-            if cond == "?":
-                continue
-            if cond:
-                self.bad_windows[j] = self.bad_windows[j] + 1 if cond == self.candidate[j] else 1
-                self.candidate[j] = cond
-                self.good_windows[j] = 0
-                if self.bad_windows[j] >= lim.raise_windows:
-                    self.confirmed[name] = cond
-            else:
-                self.bad_windows[j] = 0
-                self.candidate[j] = ""
-                self.good_windows[j] += 1
-                if name in self.confirmed and self.good_windows[j] >= lim.clear_windows:
-                    del self.confirmed[name]
+        judge_window(self.acc, self.fitted, self._peers, self._n_peers, self._baseline, self._has_baseline,
+                     lim.missing_fraction, self.stuck_ticks, lim.saturated_fraction, lim.dead_std_m_s2,
+                     lim.noisy_ratio, lim.raise_windows, lim.clear_windows, self.last_std, self.bad_windows,
+                     self.good_windows, self._candidate, self._confirm, self._clear)
+        names = self.names
+        for j in np.flatnonzero(self._confirm).tolist():
+            self.confirmed[names[j]] = CONDITIONS[int(self._confirm[j]) - 1]
+        if self.confirmed:
+            for name in [k for k in self.confirmed if k in self._col and self._clear[self._col[k]]]:
+                del self.confirmed[name]
         # a concentrator whose frames are missing for most of the window
         self._judge_integrators({f"{b}.concentrator": (0.0 if self.bogie_valid[i] >= 0.5 * self.window_ticks
                                                         else math.inf) for i, b in enumerate(self.bogie_names)},
@@ -260,6 +419,7 @@ class SensorMonitor:
         self.acc[:] = 0.0
         self.acc[_LAST] = np.nan  # a run does not carry across windows
         self.ticks_in_window = 0
+        self._publish()
 
     def _judge_integrators(self, integrators: Mapping[str, float], condition: str = "runaway_integrator") -> None:
         lim = self.limits
@@ -276,11 +436,15 @@ class SensorMonitor:
                 if self.confirmed.get(name) == condition and self.integrator_good[name] >= lim.clear_windows:
                     del self.confirmed[name]
 
+    def _publish(self) -> None:
+        """Rebuild the report's dicts (confirmed faults, their modules, last window's std)."""
+        self._faults = dict(sorted(self.confirmed.items()))
+        self._dep = {ch: tuple(self.channel_modules.get(ch, ())) for ch in self._faults}
+        self._std = dict(zip(self._fitted_names, self.last_std[self._fitted_idx].tolist()))
+
     def report(self) -> SensorReport:
-        faults = dict(sorted(self.confirmed.items()))
-        dep = {ch: tuple(self.channel_modules.get(ch, ())) for ch in faults}
-        std = {self.names[j]: float(self.last_std[j]) for j in range(len(self.names)) if self.fitted[j]}
-        return SensorReport(self.sample_index, faults, dep, std)
+        self._publish()
+        return SensorReport(self.sample_index, dict(self._faults), dict(self._dep), dict(self._std))
 
     # -- checkpoint ------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -289,7 +453,7 @@ class SensorMonitor:
             "ticks_in_window": self.ticks_in_window,
             "bad_windows": self.bad_windows.tolist(),
             "good_windows": self.good_windows.tolist(),
-            "candidate": list(self.candidate),
+            "candidate": self.candidate,
             "confirmed": dict(self.confirmed),
             "integrator_bad": dict(self.integrator_bad),
             "integrator_good": dict(self.integrator_good),
@@ -305,12 +469,19 @@ class SensorMonitor:
         self.ticks_in_window = int(d["ticks_in_window"])
         self.bad_windows[:] = d["bad_windows"]
         self.good_windows[:] = d["good_windows"]
-        self.candidate = list(d["candidate"])
+        codes = {"": 0, **{k: i + 1 for i, k in enumerate(CONDITIONS)}}
+        cand = list(d["candidate"])
+        bad = [x for x in cand if x not in codes]
+        if len(cand) != len(self._candidate) or bad:
+            raise ValueError(f"sensor monitor state: candidate {cand[:6]} (unknown {bad[:3]}), expected "
+                             f"{len(self._candidate)} of {sorted(codes)}")
+        self._candidate[:] = [codes[x] for x in cand]
         self.confirmed = dict(d["confirmed"])
         self.integrator_bad = dict(d["integrator_bad"])
         self.integrator_good = dict(d["integrator_good"])
         self.sample_index = int(d["sample_index"])
         self.bogie_valid[:] = d.get("bogie_valid", [self.ticks_in_window] * len(self.bogie_names))
+        self._publish()
 
 
 # ----------------------------------------------------------------------------------------

@@ -171,3 +171,106 @@ def test_self_test_left_right_swap_by_roll_correlation(config):
     assert res[("A.axlebox_2L.z", "A.axlebox_2R.z")] == "swapped"
     others = {k: r for k, r in res.items() if k != ("A.axlebox_2L.z", "A.axlebox_2R.z")}
     assert len(others) >= 8 and set(others.values()) == {"ok"}
+
+
+def test_tick_kernel_equals_its_python_twin():
+    from locomon_edge.diagnosis.sensors import accumulate_ticks, accumulate_ticks_py
+
+    rng = np.random.default_rng(10)
+    c = 7
+    v = np.round(rng.normal(0, 1, (250, c)), 1)
+    v[20:70, 2] = -0.3  # a run
+    v[100:130, 4] = np.nan
+    v[::9, 5] = 4.0  # at range
+    valid = rng.random((250, 2)) > 0.1
+    bogie_col = np.array([0, 0, 0, 1, 1, 1, 0], dtype=np.int64)
+    at_range = 0.98 * np.full(c, 4.0)
+    out = []
+    for kernel in (accumulate_ticks, accumulate_ticks_py):
+        acc = np.zeros((N_ACC, c))
+        acc[_LAST] = np.nan
+        bogie_valid = np.zeros(2, np.int64)
+        takes = []
+        start = 0
+        for max_ticks in (1, 40, 3, 1000, 17, 1000):  # a window end stops it; batches carry the state
+            take = kernel(v, valid, start, bogie_col, at_range, acc, bogie_valid, max_ticks)
+            takes.append(take)
+            start += take
+        out.append((acc, bogie_valid, takes))
+    (a, bv_a, t_a), (b, bv_b, t_b) = out
+    assert t_a == t_b == [1, 40, 3, 206, 0, 0]
+    np.testing.assert_array_equal(bv_a, bv_b)
+    assert bv_a.tolist() == valid.sum(axis=0).tolist()
+    np.testing.assert_array_equal(a, b)
+    assert a[6, 2] >= 30 and a[1, 4] > 0 and a[4, 5] > 0
+
+
+def test_window_judgement_kernel_equals_its_python_twin(config):
+    from locomon_edge.diagnosis.sensors import judge_window, judge_window_py
+
+    v = config.vehicle
+    lim = config.diagnosis.sensors
+    rng = np.random.default_rng(11)
+    names = [ch.name for ch in v.channels_all]
+    for baseline in (None, {names[3]: 0.4, names[9]: 0.0}):
+        mon = SensorMonitor(lim, v, FS, baseline_std_m_s2=baseline)
+        c = len(names)
+        states = []
+        for _ in range(2):
+            states.append([np.zeros(c), np.zeros(c, np.int64), np.zeros(c, np.int64), np.zeros(c, np.int64),
+                           np.zeros(c, np.int64), np.zeros(c, bool)])
+        seen = set()
+        for w in range(40):
+            acc = np.zeros((N_ACC, c))
+            count = rng.integers(0, 3, c) * rng.integers(0, 1000, c).astype(float)
+            acc[0] = count
+            acc[1] = np.where(rng.random(c) < 0.1, rng.integers(0, 1000, c), 0)
+            mean = rng.normal(0, 1, c)
+            sd = np.exp(rng.normal(-1, 2, c))
+            acc[2] = mean * count
+            acc[3] = (sd**2 + mean**2) * count
+            acc[4] = np.where(rng.random(c) < 0.05, count * 0.01, 0)
+            acc[6] = np.where(rng.random(c) < 0.05, 600, 3)
+            for kernel, (last_std, bad, good, cand, confirm, clear) in zip((judge_window, judge_window_py), states):
+                kernel(acc, mon.fitted, mon._peers, mon._n_peers, mon._baseline, mon._has_baseline,
+                       lim.missing_fraction, mon.stuck_ticks, lim.saturated_fraction, lim.dead_std_m_s2,
+                       lim.noisy_ratio, lim.raise_windows, lim.clear_windows, last_std, bad, good, cand, confirm,
+                       clear)
+            for x, y in zip(*states):
+                np.testing.assert_array_equal(x, y)
+            seen.update(states[0][3].tolist())
+        assert seen >= {0, 1, 2, 3, 4, 5}  # every condition was judged
+
+
+def test_checkpoint_mid_window_continues_identically_and_reports_keep_their_faults(config):
+    import json
+
+    v = config.vehicle
+    lim = config.diagnosis.sensors
+    rng = np.random.default_rng(12)
+    j = col(v, "A.frame_RL.z")
+    xs = []
+    for k in range(6):
+        x = vibration(v, FS, rng)
+        if k < 3:
+            x[:, j] = 1.5
+        xs.append(x)
+    a = SensorMonitor(lim, v, FS)
+    reports = []
+    for k in range(2):
+        for t in range(0, FS, 250):
+            reports.append(a.process(block(xs[k][t : t + 250], k * FS + t)))
+    first = reports[0]
+    reports.append(a.process(block(xs[2][:400], 2 * FS)))  # mid window, the fault already confirmed
+    assert first.faults == {} and reports[-1].faults == {"A.frame_RL.z": "stuck"}
+    b = SensorMonitor(lim, v, FS)
+    b.load_state_dict(json.loads(json.dumps(a.state_dict())))
+    assert b.candidate == a.candidate and b.candidate[j] == "stuck"
+    for mon in (a, b):
+        mon.process(block(xs[2][400:], 2 * FS + 400))
+        for k in range(3, 6):
+            mon.process(block(xs[k], k * FS))
+    assert json.dumps(a.state_dict()) == json.dumps(b.state_dict())
+    assert a.report() == b.report()
+    with pytest.raises(ValueError, match="candidate"):
+        b.load_state_dict({**a.state_dict(), "candidate": ["bogus"] * len(v.channels_all)})
