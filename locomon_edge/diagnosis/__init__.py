@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import replace
 from typing import Any
 
 from .. import __version__
@@ -44,7 +43,7 @@ from .alarms import (
     Seen,
 )
 from .health import FAULT, SETTLING, HealthTracker, Judgement
-from .isolation import Family, FamilyCache, element_kind, estimate_key, estimate_property, isolate
+from .isolation import Family, FamilyCache, element_kind, estimate_key, estimate_property, evolve, isolate
 from .sensors import SensorMonitor, SensorReport, default_channel_modules, self_test
 from .settings import DiagnosisSettings, parse_diagnosis
 from .tracking import WindowTracker
@@ -82,11 +81,11 @@ def select_tracking(estimates: Sequence[ParameterEstimate]) -> list[ParameterEst
     for k, e in by_key.items():
         t = tracking.get(k)
         if t is not None and t.settled and not t.frozen:
-            e = ParameterEstimate(**{**t.__dict__, "name": e.name})
+            e = evolve(t, name=e.name)
         out.append(e)
     for k, t in tracking.items():
         if k not in by_key:
-            out.append(ParameterEstimate(**{**t.__dict__, "name": k[2]}))
+            out.append(evolve(t, name=k[2]))
     return out
 
 
@@ -178,7 +177,7 @@ class Diagnoser:
             estimates = self.window.process(estimates)
         if moving:  # still moving: no verdict on it (a window estimate after a change is judged on its own)
             changed = self.window.changed if self.window is not None else ()
-            estimates = [replace(e, settled=False) if estimate_key(e) in moving and estimate_key(e) not in changed
+            estimates = [evolve(e, settled=False) if estimate_key(e) in moving and estimate_key(e) not in changed
                          else e for e in estimates]
         frozen_modules = self._sensor_alarms(estimates, sensor_report, seen, events)
         held = self._gate(int(sample_index), speed_mps, conditions)
@@ -281,7 +280,7 @@ class Diagnoser:
             else:
                 since = self._settled_since.setdefault(key, sample_index)
                 if sample_index - since < need:
-                    e = replace(e, settled=False)
+                    e = evolve(e, settled=False)
             out.append(e)
         return out
 
@@ -299,10 +298,7 @@ class Diagnoser:
         if need <= 0:
             self._drift_hist.clear()
             return set()
-        scale: dict[tuple[str, str], float] = {}
-        for e in estimates:
-            k = (e.bogie, e.quantity)
-            scale[k] = max(scale.get(k, 0.0), abs(e.reference))
+        scale: dict[tuple[str, str], float] | None = None  # built when a reference of 0 needs it
         moving = set()
         for e in estimates:
             key = estimate_key(e)
@@ -316,7 +312,14 @@ class Diagnoser:
                 h.append((sample_index, float(e.estimate), float(e.std)))
             while len(h) >= 2 and h[1][0] <= sample_index - need:
                 h.popleft()
-            ref = abs(e.reference) or scale.get((e.bogie, e.quantity), 0.0)
+            ref = abs(e.reference)
+            if not ref:
+                if scale is None:
+                    scale = {}
+                    for x in estimates:
+                        k = (x.bogie, x.quantity)
+                        scale[k] = max(scale.get(k, 0.0), abs(x.reference))
+                ref = scale.get((e.bogie, e.quantity), 0.0)
             if sample_index - h[0][0] < need:
                 moving.add(key)  # not yet a full window of history (e.g. just restored)
             elif ref > 0 and abs(e.estimate - h[0][1]) > v.max_drift_relative * ref:
@@ -387,7 +390,7 @@ class Diagnoser:
 
     def _judge_family(self, fam: Family, seen: Seen, held: bool, frozen_modules: set[str], events: list) -> None:
         iso_cfg = self.settings.isolation
-        tracker = self._tracker(fam.key, fam.kind, fam.prop, fam.quantity)
+        tracker = self.trackers.get(fam.key) or self._tracker(fam.key, fam.kind, fam.prop, fam.quantity)
         if fam.key not in self._modules:
             self._modules[fam.key] = tuple(sorted({e.module for e in fam.estimates}))
         nominals = self._family_nominals.get(fam.key)
@@ -401,12 +404,16 @@ class Diagnoser:
                 if v:
                     nominals[x] = v
             self._family_nominals[fam.key] = nominals
-        sensor_fault = any(e.frozen or f"{e.bogie}.{e.module}" in frozen_modules for e in fam.estimates)
+        if frozen_modules:
+            sensor_fault = any(e.frozen or f"{e.bogie}.{e.module}" in frozen_modules for e in fam.estimates)
+        else:
+            sensor_fault = any(e.frozen for e in fam.estimates)
         # judge on the settled members (a restarted tracking estimate, or a module still settling,
         # drops out until it settles); unsettled when none is
         ready = [e for e in fam.estimates if e.settled]
         settled = bool(ready)
-        fam = replace(fam, estimates=ready) if ready and len(ready) < len(fam.estimates) else fam
+        if ready and len(ready) < len(fam.estimates):
+            fam = Family(fam.key, fam.bogie, fam.quantity, fam.kind, fam.prop, fam.elements, ready)
         iso = isolate(fam, iso_cfg.evidence_chi2, iso_cfg.ambiguity_chi2, self.baselines or None, nominals)
         info = self._health.setdefault(fam.key, {})
         info.update(
@@ -473,6 +480,6 @@ class Diagnoser:
     def _element_reference(self, fam: Family, element: str) -> float:
         for e in fam.estimates:
             if element in e.elements and not e.name.endswith(("_front_minus_rear", "_left_minus_right")):
-                return abs(self.baselines.get(estimate_key(e), e.reference))
+                return abs(self.baselines.get(estimate_key(e), e.reference)) if self.baselines else abs(e.reference)
         d = self._vehicle_nominals.get(element, {})
         return next((v for v in d.values() if v), math.nan)

@@ -31,7 +31,7 @@ SETTLING, NOT_IDENTIFIABLE, SENSOR_FAULT = "settling", "not_identifiable", "sens
 STATES = (OK, WATCH, FAULT, SETTLING, NOT_IDENTIFIABLE, SENSOR_FAULT)
 
 
-@dataclass
+@dataclass(slots=True)
 class Judgement:
     """The value one health tracker judges at one evaluation."""
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 from ..records import ParameterEstimate
@@ -86,6 +86,20 @@ def estimate_key(e: ParameterEstimate) -> str:
     return f"{e.bogie}.{e.module}.{e.name}"
 
 
+def evolve(e, **changes):
+    """``dataclasses.replace(e, **changes)`` for the frozen records (no ``__post_init__``): the
+    fields are copied into a new instance without the frozen ``__init__``'s per-field
+    ``object.__setattr__`` (several times cheaper; the diagnosis replaces records every second)."""
+    d = getattr(e, "__dict__", None)
+    if d is None or hasattr(type(e), "__post_init__") or not changes.keys() <= d.keys():
+        return replace(e, **changes)
+    new = object.__new__(type(e))
+    nd = new.__dict__
+    nd.update(d)
+    nd.update(changes)
+    return new
+
+
 @dataclass
 class Family:
     """Identifiable estimates of one bogie and quantity linked by shared elements."""
@@ -99,7 +113,7 @@ class Family:
     estimates: list[ParameterEstimate]
 
 
-@dataclass
+@dataclass(slots=True)
 class Isolation:
     """Result of the hypothesis test on one family."""
 
@@ -188,27 +202,35 @@ def element_nominals(fam: Family, fallback: Mapping[str, float] | None = None) -
     return k
 
 
-_ROWS_CACHE: dict[tuple, list[list[float]]] = {}
+_ROWS_CACHE: dict[tuple, tuple[list[list[float]], dict[str, int], float, dict]] = {}
 
 
-def _prediction_rows(fam: Family, nominals: Mapping[str, float] | None, idx: Mapping[str, int]) -> list[list[float]]:
-    """p_j(e) = c_je k_e for every member j (a row over fam.elements); depends only on the
-    family's layout, its records' references and the nominals, so it is cached on those."""
-    key = (fam.key, tuple((e.name, e.module, e.elements, e.reference) for e in fam.estimates),
-           tuple(sorted(nominals.items())) if nominals else None)
-    rows = _ROWS_CACHE.get(key)
-    if rows is None:
+def _prediction_rows(fam: Family, nominals: Mapping[str, float] | None) -> tuple[list[list[float]], dict[str, int],
+                                                                               float, dict]:
+    """(rows, idx, sum of the first row, {hypothesis: p_j(h) over all rows}): p_j(e) = c_je k_e
+    for every member j (a row over fam.elements, column idx[e]); depends only on the family's
+    layout, its records' references and the nominals, so it is cached on those."""
+    ests = fam.estimates
+    if len(ests) == 1:
+        e = ests[0]
+        layout = ((e.name, e.module, e.elements, e.reference),)
+    else:
+        layout = tuple((e.name, e.module, e.elements, e.reference) for e in ests)
+    key = (fam.key, layout, tuple(sorted(nominals.items())) if nominals else None)
+    hit = _ROWS_CACHE.get(key)
+    if hit is None:
+        idx = {x: i for i, x in enumerate(fam.elements)}
         k = element_nominals(fam, nominals)
         rows = []
-        for e in fam.estimates:
+        for e in ests:
             row = [0.0] * len(fam.elements)
             for x, c in zip(e.elements, coefficients(e)):
                 row[idx[x]] = float(c) * k[x]
             rows.append(row)
         if len(_ROWS_CACHE) > 4096:  # bounded: layouts do not change in service
             _ROWS_CACHE.clear()
-        _ROWS_CACHE[key] = rows
-    return rows
+        hit = _ROWS_CACHE[key] = (rows, idx, sum(rows[0]) if rows else 0.0, {})
+    return hit
 
 
 def isolate(
@@ -223,9 +245,8 @@ def isolate(
     ``references`` overrides ``reference`` per estimate key (re-baselined values). Returns None
     when no member has a finite, positive std. Plain Python: the systems are tiny (<= 4 elements,
     a few estimates) and numpy's per-call overhead would dominate."""
-    idx = {x: i for i, x in enumerate(fam.elements)}
+    all_rows, idx, pj, p_all = _prediction_rows(fam, nominals)
     n_el = len(fam.elements)
-    all_rows = _prediction_rows(fam, nominals, idx)
     if len(fam.estimates) == 1:
         # one estimate (most families): every hypothesis fits it exactly, the whole family is named
         # (the same arithmetic as fit() below on one row)
@@ -233,7 +254,7 @@ def isolate(
         ref = references.get(estimate_key(e), e.reference) if references else e.reference
         if not (math.isfinite(e.estimate) and math.isfinite(e.std) and e.std > 0 and math.isfinite(ref)):
             return None
-        wj, dj, pj = 1.0 / e.std**2, e.estimate - ref, sum(all_rows[0])
+        wj, dj = 1.0 / e.std**2, e.estimate - ref
         spp = wj * pj * pj
         a, sa = (0.0, math.inf) if spp <= 0 else (max((wj * pj * dj) / spp, -1.0), 1.0 / math.sqrt(spp))
         return Isolation(fam.elements, 1.0 + a, sa, wj * dj * dj, 0.0, 0.0, fam.elements, False)
@@ -251,9 +272,15 @@ def isolate(
         return None
     chi2_0 = sum(wj * dj * dj for wj, dj in zip(w, d))
 
+    every_row = len(rows) == len(all_rows)  # p_j(h) over all rows is cached per hypothesis
+
     def fit(members: Sequence[str]) -> tuple[float, float, float]:
-        cols = [idx[x] for x in members]
-        p = [sum(r[c] for c in cols) for r in rows]
+        p = p_all.get(members) if every_row else None
+        if p is None:
+            cols = [idx[x] for x in members]
+            p = [sum(r[c] for c in cols) for r in rows]
+            if every_row:
+                p_all[tuple(members)] = p
         spp = sum(wj * pj * pj for wj, pj in zip(w, p))
         if spp <= 0:
             return 0.0, math.inf, chi2_0
@@ -268,7 +295,7 @@ def isolate(
         return Isolation(fam.elements, 1.0 + a, sa, chi2_0, 0.0, 0.0, fam.elements, False)
     hyps: list[tuple[tuple[str, ...], float]] = []
     for x in fam.elements:
-        hyps.append(((x,), fit([x])[2]))
+        hyps.append(((x,), fit((x,))[2]))
     if n_el > 1:
         hyps.append((fam.elements, fit(fam.elements)[2]))
     hyps.sort(key=lambda h: (h[1], len(h[0])))

@@ -25,10 +25,9 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import replace
 
 from ..records import ParameterEstimate
-from .isolation import estimate_key
+from .isolation import estimate_key, evolve
 
 
 class WindowTracker:
@@ -94,7 +93,7 @@ class WindowTracker:
                 self.count[key] = 0
                 if z < self.z_change / 2:
                     self.changed.discard(key)
-            out.append(replace(e, estimate=th_w, std=sd_w) if key in self.changed else e)
+            out.append(evolve(e, estimate=th_w, std=sd_w) if key in self.changed else e)
         return out
 
     def _forget(self, key: str) -> None:

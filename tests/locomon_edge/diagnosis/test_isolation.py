@@ -88,3 +88,42 @@ def test_family_cache_matches_families_and_follows_a_new_record_layout():
     third = ksz_combinations(bogie="B") + [csx(0.9), kpy1(1.0)]
     assert _view(cache(third)) == _view(families(third))
     assert len(cache(third)) != len(cache(second))
+
+
+def test_cached_prediction_rows_and_hypotheses_give_the_fresh_result():
+    """isolate caches p_j(h) per family layout: every call must equal a call on an empty cache,
+    also when a member drops out (NaN std) and the cached all-row vectors do not apply."""
+    import dataclasses
+
+    from locomon_edge.diagnosis import isolation
+
+    rng = np.random.default_rng(21)
+    for k in range(12):
+        fams = families(ksz_combinations({CORNERS[k % 4]: 0.5 + 0.2 * k}, rel_std=0.02, rng=rng)
+                        + [kpy1(1.0 + 0.1 * k, module="lateral"), kpy1(1.2, module="yaw"), csx(0.4 + 0.05 * k)])
+        for fam in fams:
+            if k % 3 == 2 and len(fam.estimates) > 1:
+                fam.estimates[1] = dataclasses.replace(fam.estimates[1], std=float("nan"))
+            warm = isolate(fam, 25, 9, nominals={x: 1e6 for x in fam.elements})
+            isolation._ROWS_CACHE.clear()
+            fresh = isolate(fam, 25, 9, nominals={x: 1e6 for x in fam.elements})
+            assert warm == fresh
+            if k == 0:
+                continue
+            assert isolate(fam, 25, 9, nominals={x: 1e6 for x in fam.elements}) == fresh
+
+
+def test_evolve_equals_dataclasses_replace():
+    import dataclasses
+
+    from locomon_edge.diagnosis.isolation import evolve
+
+    e = csx(0.7)
+    for changes in ({"settled": False}, {"estimate": 1.0, "std": 2.0}, {"name": "Csx2"}):
+        a, b = evolve(e, **changes), dataclasses.replace(e, **changes)
+        assert a == b and type(a) is type(b) and a is not e
+        assert hash(a) == hash(b)
+    with pytest.raises(TypeError):
+        evolve(e, no_such_field=1)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        evolve(e, settled=False).settled = True
