@@ -22,6 +22,7 @@ z -> vertical, y -> lateral and yaw, x -> yaw); those modules' estimates are to 
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -342,6 +343,24 @@ class SensorMonitor:
         self._shape = (c,)
         self._n_bogies = len(self.bogie_names)
         self.reset()
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile (or load from the numba cache) both kernels now, on scratch state, so that the
+        first window end of a live run does not stall on a compile."""
+        scratch = copy.deepcopy({k: getattr(self, k) for k in ("acc", "bad_windows", "good_windows", "_candidate",
+                                                                "last_std", "bogie_valid", "_confirm", "_clear")})
+        accumulate_ticks(np.zeros((0, len(self.channels))), np.zeros((0, self._n_bogies), dtype=bool), 0,
+                         self._bogie_col, self._at_range, scratch["acc"], scratch["bogie_valid"], self.window_ticks)
+        self._judge(scratch)
+
+    def _judge(self, st: Mapping[str, np.ndarray]) -> None:
+        lim = self.limits
+        judge_window(st["acc"], self.fitted, self._peers, self._n_peers, self._baseline, self._has_baseline,
+                     float(lim.missing_fraction), int(self.stuck_ticks), float(lim.saturated_fraction),
+                     float(lim.dead_std_m_s2), float(lim.noisy_ratio), int(lim.raise_windows),
+                     int(lim.clear_windows), st["last_std"], st["bad_windows"], st["good_windows"],
+                     st["_candidate"], st["_confirm"], st["_clear"])
 
     def reset(self) -> None:
         c = len(self.channels)
@@ -400,11 +419,7 @@ class SensorMonitor:
         return SensorReport(self.sample_index, self._faults, self._dep, self._std)
 
     def _end_window(self) -> None:
-        lim = self.limits
-        judge_window(self.acc, self.fitted, self._peers, self._n_peers, self._baseline, self._has_baseline,
-                     lim.missing_fraction, self.stuck_ticks, lim.saturated_fraction, lim.dead_std_m_s2,
-                     lim.noisy_ratio, lim.raise_windows, lim.clear_windows, self.last_std, self.bad_windows,
-                     self.good_windows, self._candidate, self._confirm, self._clear)
+        self._judge(self.__dict__)
         names = self.names
         for j in np.flatnonzero(self._confirm).tolist():
             self.confirmed[names[j]] = CONDITIONS[int(self._confirm[j]) - 1]
