@@ -390,7 +390,7 @@ class SensorMonitor:
 
         Per block this is one kernel call (:func:`accumulate_ticks`); the judgement runs once
         per window. The report's dicts are shared by every report until the next change of the
-        confirmed faults or window end: treat them as read-only."""
+        confirmed faults or window end (``report_version`` then changes): treat them as read-only."""
         values = block.values
         if values.dtype != np.float64 or not values.flags.c_contiguous:
             values = np.ascontiguousarray(values, dtype=np.float64)
@@ -452,7 +452,9 @@ class SensorMonitor:
                     del self.confirmed[name]
 
     def _publish(self) -> None:
-        """Rebuild the report's dicts (confirmed faults, their modules, last window's std)."""
+        """Rebuild the report's dicts (confirmed faults, their modules, last window's std) and bump
+        ``report_version``: a caller may skip its per-block work while the version is unchanged."""
+        self.report_version = getattr(self, "report_version", 0) + 1
         self._faults = dict(sorted(self.confirmed.items()))
         self._dep = {ch: tuple(self.channel_modules.get(ch, ())) for ch in self._faults}
         self._std = dict(zip(self._fitted_names, self.last_std[self._fitted_idx].tolist()))

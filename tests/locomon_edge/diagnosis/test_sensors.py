@@ -274,3 +274,26 @@ def test_checkpoint_mid_window_continues_identically_and_reports_keep_their_faul
     assert a.report() == b.report()
     with pytest.raises(ValueError, match="candidate"):
         b.load_state_dict({**a.state_dict(), "candidate": ["bogus"] * len(v.channels_all)})
+
+
+def test_report_version_changes_exactly_when_the_report_can(config):
+    v = config.vehicle
+    mon = SensorMonitor(config.diagnosis.sensors, v, FS)
+    rng = np.random.default_rng(13)
+    j = col(v, "B.motor_4.z")
+    seen = []
+    for k in range(3):
+        x = vibration(v, FS, rng)
+        x[:, j] = 2.0
+        for t in range(0, FS, 100):
+            ver = mon.report_version
+            r = mon.process(block(x[t : t + 100], k * FS + t))
+            ended = t == FS - 100
+            assert (mon.report_version != ver) == ended
+            if not ended:
+                assert r.faults is mon.process(block(x[:0], 0)).faults  # shared while unchanged
+            seen.append(dict(r.faults))
+    assert seen[9] == {} and seen[19] == {"B.motor_4.z": "stuck"}
+    ver = mon.report_version
+    mon.process(block(x[:10], 3 * FS), integrators={"B.frame_disp_y": 0.0})
+    assert mon.report_version == ver  # an integrator judged without a change: same report
