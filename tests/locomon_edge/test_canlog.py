@@ -82,3 +82,32 @@ def test_bad_inputs_name_the_file(tmp_path):
     junk.write_bytes(b"this is not a BLF file" * 10)
     with pytest.raises(InputError, match="junk.blf"):
         list(iter_frame_batches(junk))
+
+
+def test_blf_fast_reader_equals_python_can_reader(tmp_path):
+    """.blf goes through locomon_edge.blf; the python-can path stays as the reference (tests/.../test_blf.py)."""
+    from locomon_edge.canlog import iter_frame_batches_python_can
+
+    b = sample_batch(300)
+    path = tmp_path / "rec.blf"
+    write_frames(path, b)
+    fast = list(iter_frame_batches(path, 64))
+    ref = list(iter_frame_batches_python_can(path, 64))
+    assert [len(x) for x in fast] == [len(x) for x in ref] == [64] * 4 + [44]
+    for f in ("timestamp", "channel", "arbitration_id", "is_fd", "dlc", "data", "flags"):
+        got, want = getattr(FrameBatch.concat(fast), f), getattr(FrameBatch.concat(ref), f)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want, err_msg=f)
+
+
+def test_python_can_path_reports_a_bad_line_after_the_frames_before(tmp_path):
+    b = sample_batch(20)
+    path = tmp_path / "rec.log"
+    write_frames(path, b)
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:10] + ["(1700000000.5) can0 12#zz"] + lines[10:]) + "\n")
+    got = []
+    with pytest.raises(InputError, match="rec.log"):
+        for x in iter_frame_batches(path, 4):
+            got.append(x)
+    assert sum(len(x) for x in got) == 10
