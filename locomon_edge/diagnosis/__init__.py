@@ -177,7 +177,7 @@ class Diagnoser:
             estimates = self.window.process(estimates)
         if moving:  # still moving: no verdict on it (a window estimate after a change is judged on its own)
             changed = self.window.changed if self.window is not None else ()
-            estimates = [evolve(e, settled=False) if estimate_key(e) in moving and estimate_key(e) not in changed
+            estimates = [evolve(e, settled=False) if (k := estimate_key(e)) in moving and k not in changed
                          else e for e in estimates]
         frozen_modules = self._sensor_alarms(estimates, sensor_report, seen, events)
         held = self._gate(int(sample_index), speed_mps, conditions)
