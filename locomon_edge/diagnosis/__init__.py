@@ -181,8 +181,14 @@ class Diagnoser:
                          else e for e in estimates]
         frozen_modules = self._sensor_alarms(estimates, sensor_report, seen, events)
         held = self._gate(int(sample_index), speed_mps, conditions)
+        # one scan of the alarm book (which keeps up to max_closed closed alarms) instead of one per
+        # family: each family only raises or clears its own source, after looking it up
+        active: dict[str, Alarm] = {}
+        for a in self.book.alarms.values():
+            if a.active:
+                active.setdefault(a.source, a)
         for fam in self._families(estimates):
-            self._judge_family(fam, seen, held, frozen_modules, events)
+            self._judge_family(fam, seen, held, frozen_modules, events, active)
         return events
 
     def active_alarms(self) -> list[Alarm]:
@@ -388,7 +394,8 @@ class Diagnoser:
                 events.append(self.book.clear(a, seen))
         return frozen
 
-    def _judge_family(self, fam: Family, seen: Seen, held: bool, frozen_modules: set[str], events: list) -> None:
+    def _judge_family(self, fam: Family, seen: Seen, held: bool, frozen_modules: set[str], events: list,
+                      active_by_source: Mapping[str, Alarm] | None = None) -> None:
         iso_cfg = self.settings.isolation
         tracker = self.trackers.get(fam.key) or self._tracker(fam.key, fam.kind, fam.prop, fam.quantity)
         if fam.key not in self._modules:
@@ -450,7 +457,7 @@ class Diagnoser:
             ratio=iso.ratio, ratio_std=iso.ratio_std, resolved=iso.resolved,
             chi2_no_fault=iso.chi2_no_fault, chi2_best=iso.chi2_best, chi2_runner_up=iso.chi2_runner_up,
         )
-        active = self.book.active_for(fam.key)
+        active = self.book.active_for(fam.key) if active_by_source is None else active_by_source.get(fam.key)
         if tracker.level == FAULT and band is not None:
             fields = dict(
                 severity=band.severity, condition=band.name, advice=band.advice,
