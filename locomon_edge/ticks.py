@@ -69,13 +69,17 @@ CB_LOST, CB_BRIDGED, CB_FRAMES_OK, CB_FAULT = range(4)
 N_COUNT_B = 4
 
 FAULT_BITS = int(Status.CONCENTRATOR_FAULT | Status.SYNC_LOST)
+ARRIVAL_TICKS = 8192  # ticks of frame arrival times kept (TickAssembler.first_arrival); divides 2^16
+N_BUS_COUNTS = 64  # per-bus frame counters for bus numbers -1 .. 62 (others: a Python dict)
 
 
 @njit(cache=True)
 def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
               ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
-              run_missing, out_idx, out_values, out_valid, out_status, out_reset, n_out):
-    """Emit tick istate[_NEXT] into the outputs (or skip it). Returns the new n_out."""
+              run_missing, ring_arrival, arrival_by_index,
+              out_idx, out_values, out_valid, out_status, out_reset, n_out):
+    """Emit tick istate[_NEXT] into the outputs (or skip it). Returns the new n_out. The tick's
+    earliest frame arrival goes to ``arrival_by_index[i % len]`` (inf: no frame)."""
     R = params[0]
     max_bridge = params[2]
     nb = ring_present.shape[1]
@@ -94,6 +98,8 @@ def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
             cnt[C_SKIPPED_TICKS] += 1
             istate[_RESET_PENDING] = 1
             ring_emitted_idx[slot] = -1
+            arrival_by_index[i % arrival_by_index.shape[0]] = np.inf
+            ring_arrival[slot] = np.inf
             istate[_NEXT] = i + 1
             return n_out
     else:
@@ -131,6 +137,8 @@ def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
             ring_emitted_valid[slot, b] = False
         ring_present[slot, b] = 0
     out_idx[n_out] = i
+    arrival_by_index[i % arrival_by_index.shape[0]] = ring_arrival[slot]
+    ring_arrival[slot] = np.inf
     out_reset[n_out] = istate[_RESET_PENDING] != 0
     if istate[_RESET_PENDING] != 0:
         cnt[C_RESETS] += 1
@@ -142,14 +150,16 @@ def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
 
 
 @njit(cache=True)
-def _assemble(bogie, counter, t, vals, status, fault, flush,
+def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
               istate, fstate, cnt, cntb, params, col0, ncol, rate_hz,
               last_values, run_missing, last_idx, last_t,
-              cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values,
+              cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values, cand_arr,
               ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
+              ring_arrival, arrival_by_index,
               out_idx, out_values, out_valid, out_status, out_reset):
     """Sequential core of :class:`TickAssembler` (see the comment above). Consumes frames while
-    the outputs have room; returns (frames consumed, ticks written)."""
+    the outputs have room; returns (frames consumed, ticks written). ``arr`` is each frame's
+    arrival time (the latency clock); a tick keeps the earliest of its frames'."""
     R = params[0]
     wait = params[1]
     max_bridge = params[2]
@@ -192,6 +202,7 @@ def _assemble(bogie, counter, t, vals, status, fault, flush,
                 cand_t[b] = t[k]
                 cand_status[b] = status[k]
                 cand_fault[b] = fault[k]
+                cand_arr[b] = arr[k]
                 for j in range(ncol[b]):
                     cand_values[b, j] = vals[k, j]
                 k += 1
@@ -205,11 +216,13 @@ def _assemble(bogie, counter, t, vals, status, fault, flush,
                 ft = cand_t[b]
                 fs = cand_status[b]
                 ff = cand_fault[b]
+                fa = cand_arr[b]
             else:
                 fi = idx
                 ft = t[k]
                 fs = status[k]
                 ff = fault[k]
+                fa = arr[k]
             if fi < istate[_NEXT]:
                 slot = fi % R
                 if ring_emitted_idx[slot] == fi and ring_emitted_valid[slot, b]:
@@ -227,7 +240,7 @@ def _assemble(bogie, counter, t, vals, status, fault, flush,
             while istate[_NEXT] <= istate[_HEAD] - (R - 2 * wait - 2):  # ring capacity
                 n_out = _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
                                   ring_values, ring_present, ring_status, ring_emitted_idx,
-                                  ring_emitted_valid, run_missing,
+                                  ring_emitted_valid, run_missing, ring_arrival, arrival_by_index,
                                   out_idx, out_values, out_valid, out_status, out_reset, n_out)
             slot = fi % R
             if ring_present[slot, b] != 0:
@@ -244,6 +257,8 @@ def _assemble(bogie, counter, t, vals, status, fault, flush,
                 else:
                     ring_values[slot, c0 + j] = vals[k, j]
             ring_status[slot, b] = fs
+            if fa < ring_arrival[slot]:
+                ring_arrival[slot] = fa
             if ff:
                 ring_present[slot, b] = 2
                 cntb[CB_FAULT, b] += 1
@@ -267,7 +282,7 @@ def _assemble(bogie, counter, t, vals, status, fault, flush,
                 break
             n_out = _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
                               ring_values, ring_present, ring_status, ring_emitted_idx,
-                              ring_emitted_valid, run_missing,
+                              ring_emitted_valid, run_missing, ring_arrival, arrival_by_index,
                               out_idx, out_values, out_valid, out_status, out_reset, n_out)
         k += 1
     if flush and k == n and istate[_HAVE_HEAD] != 0:
@@ -278,7 +293,7 @@ def _assemble(bogie, counter, t, vals, status, fault, flush,
         while istate[_NEXT] <= istate[_HEAD] and n_out < cap:
             n_out = _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
                               ring_values, ring_present, ring_status, ring_emitted_idx,
-                              ring_emitted_valid, run_missing,
+                              ring_emitted_valid, run_missing, ring_arrival, arrival_by_index,
                               out_idx, out_values, out_valid, out_status, out_reset, n_out)
     return k, n_out
 
@@ -336,6 +351,85 @@ def _classify_decode(ids, dlc, is_fd, flags, expected, data, frame_ids, data_ids
                 vals[i, c] = raw * scale[b, c]
 
 
+@njit(cache=True)
+def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr0, arr_per_s,
+                 fids, dids, scale, table, bus_counts, bad_counts,
+                 s_exp, s_bogie, s_reason, s_counter, s_status, s_vals, s_t, s_arr, s_fault,
+                 istate, fstate, cnt, cntb, params, col0, ncol, rate_hz,
+                 last_values, run_missing, last_idx, last_t,
+                 cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values, cand_arr,
+                 ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
+                 ring_arrival, arrival_by_index,
+                 out_idx, out_values, out_valid, out_status, out_reset, cuts):
+    """:meth:`TickAssembler.push` in one call: per-bus frame counts (``bus_counts[bus + 1]``), the
+    framing/CRC/decode pass (:func:`_classify_decode`, bad frames counted in ``bad_counts`` by
+    reason and dropped), the good frames compacted into the scratch arrays ``s_*`` (arrival
+    ``arr0 + arr_per_s * timestamp``), then :func:`_assemble`; the emitted ticks are cut into
+    blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. Returns (good frames,
+    good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``)."""
+    n = ts.shape[0]
+    nbus = bus_counts.shape[0]
+    other = 0
+    for i in range(n):
+        c = np.int64(channel[i]) + 1
+        if c >= 0 and c < nbus:
+            bus_counts[c] += 1
+        else:
+            other += 1
+        if exp.shape[0] == n:
+            s_exp[i] = exp[i]
+        else:
+            s_exp[i] = exp_scalar
+    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], s_exp[:n], data, fids, dids, scale, ncol, table,
+                     s_bogie, s_reason, s_counter, s_status, s_vals)
+    g = 0
+    nc = s_vals.shape[1]
+    for i in range(n):
+        r = s_reason[i]
+        if r != 0:
+            bad_counts[r] += 1
+            continue
+        if g != i:
+            s_bogie[g] = s_bogie[i]
+            s_counter[g] = s_counter[i]
+            s_status[g] = s_status[i]
+            for j in range(nc):
+                s_vals[g, j] = s_vals[i, j]
+        s_t[g] = ts[i]
+        s_arr[g] = arr0 + arr_per_s * ts[i]
+        s_fault[g] = (s_status[g] & FAULT_BITS) != 0
+        g += 1
+    k = 0
+    m = 0
+    if g > 0:
+        k, m = _assemble(s_bogie[:g], s_counter[:g], s_t[:g], s_vals[:g], s_status[:g], s_fault[:g], s_arr[:g], False,
+                         istate, fstate, cnt, cntb, params, col0, ncol, rate_hz,
+                         last_values, run_missing, last_idx, last_t,
+                         cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values, cand_arr,
+                         ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
+                         ring_arrival, arrival_by_index,
+                         out_idx, out_values, out_valid, out_status, out_reset)
+    nblk = _cut_blocks(out_idx, out_reset, m, cuts)
+    return g, k, m, nblk, other
+
+
+@njit(cache=True)
+def _cut_blocks(out_idx, out_reset, m, cuts):
+    """Edges of the blocks of the first ``m`` emitted ticks (a reset or an index jump starts one)
+    into ``cuts``; returns the number of blocks."""
+    if m == 0:
+        return 0
+    nblk = 0
+    cuts[0] = 0
+    for i in range(1, m):
+        if out_reset[i] or out_idx[i] != out_idx[i - 1] + 1:
+            nblk += 1
+            cuts[nblk] = i
+    nblk += 1
+    cuts[nblk] = m
+    return nblk
+
+
 def _python_twin():
     """The plain-Python twin of :func:`_assemble` (same code, calling the twin of _emit_one)."""
     import types
@@ -343,6 +437,18 @@ def _python_twin():
     env = dict(globals())
     env["_emit_one"] = _emit_one.py_func
     return types.FunctionType(_assemble.py_func.__code__, env, "_assemble_py")
+
+
+def _python_twin_push():
+    """The plain-Python twin of :func:`_push_frames` (calling the twins of the kernels it calls)."""
+    import types
+
+    env = dict(globals())
+    env["_emit_one"] = _emit_one.py_func
+    env["_assemble"] = types.FunctionType(_assemble.py_func.__code__, env, "_assemble_py")
+    env["_classify_decode"] = _classify_decode.py_func
+    env["_cut_blocks"] = _cut_blocks.py_func
+    return types.FunctionType(_push_frames.py_func.__code__, env, "_push_frames_py")
 
 
 BAD_REASONS = ("error_frame", "remote_frame", "unknown_id", "length", "wrong_bus", "crc")
@@ -420,9 +526,66 @@ class TickAssembler:
         self.ring_status = np.zeros((R, nb), np.uint8)
         self.ring_emitted_idx = np.full(R, -1, np.int64)
         self.ring_emitted_valid = np.zeros((R, nb), np.bool_)
-        self.bad = dict.fromkeys(BAD_REASONS, 0)
-        self.frames_by_bus: dict[int, int] = {}
+        self.cand_arr = np.zeros(nb, np.float64)
+        self.ring_arrival = np.full(R, np.inf)
+        # the earliest frame arrival (the caller's clock, see push) of each emitted tick, by sample
+        # index modulo ARRIVAL_TICKS (a divisor of 2^16: a restart's counter offset keeps the slot)
+        self.arrival_by_index = np.full(ARRIVAL_TICKS, np.inf)
+        self.bad_counts = np.zeros(len(BAD_REASONS) + 1, np.int64)
+        self.bus_counts = np.zeros(N_BUS_COUNTS, np.int64)  # frames by bus number + 1 (-1 .. 62)
+        self._other_buses: dict[int, int] = {}
         self.frames_total = 0
+        self._push_kernel = _push_frames if use_jit else _python_twin_push()
+        self._no_exp = np.zeros(0, np.int64)
+        self._grow_scratch(1024)
+        cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
+        self._out = (
+            np.empty(cap, np.int64),
+            np.empty((cap, self.n_channels), np.float64),
+            np.empty((cap, nb), np.bool_),
+            np.empty((cap, nb), np.uint8),
+            np.empty(cap, np.bool_),
+        )
+        self._cuts = np.zeros(cap + 1, np.int64)
+
+    def _grow_scratch(self, n: int) -> None:
+        """Per-frame scratch of the push kernel, for batches of up to ``n`` frames."""
+        self._scap = int(n)
+        self._scratch = (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.zeros(n, np.int64),
+                         np.zeros(n, np.uint8), np.empty((n, self.max_nch), np.float64), np.empty(n, np.float64),
+                         np.empty(n, np.float64), np.empty(n, np.bool_))
+
+    @property
+    def bad(self) -> dict[str, int]:
+        """Bad frames so far by reason (dropped before alignment)."""
+        return {name: int(self.bad_counts[k + 1]) for k, name in enumerate(BAD_REASONS)}
+
+    @property
+    def frames_by_bus(self) -> dict[int, int]:
+        """Frames received so far by bus number (all frames, good or bad)."""
+        out = {int(i) - 1: int(self.bus_counts[i]) for i in np.flatnonzero(self.bus_counts)}
+        for k, v in self._other_buses.items():
+            out[k] = out.get(k, 0) + v
+        return out
+
+    def first_arrival(self, first: int, last: int) -> float:
+        """The earliest frame arrival (the clock of ``push``'s ``arrival``) among the ticks
+        ``first .. last`` (sample indices as assembled, or shifted by multiples of 2^16); inf if
+        none of them had a frame or they are older than the last ``ARRIVAL_TICKS`` ticks."""
+        n = ARRIVAL_TICKS
+        if last < first:
+            return np.inf
+        if last - first >= n:
+            first = last - n + 1
+        a, b = first % n, last % n
+        arr = self.arrival_by_index
+        if a <= b:
+            return float(arr[a : b + 1].min())
+        return float(min(arr[a:].min(), arr[: b + 1].min()))
+
+    def arrival_of(self, index: int) -> float:
+        """The earliest frame arrival of tick ``index`` (inf if it had none)."""
+        return float(self.arrival_by_index[index % ARRIVAL_TICKS])
 
     @classmethod
     def from_config(cls, config, codec: FrameCodec | None = None, use_jit: bool = True) -> "TickAssembler":
@@ -445,73 +608,95 @@ class TickAssembler:
 
     # -- compile / warm-up --------------------------------------------------------------
     def warm_up(self) -> None:
-        """Compile (or load from the numba cache) the kernels; the state is not changed."""
+        """Compile (or load from the numba cache) the kernels for the frame batches the sources
+        make (:class:`~locomon_edge.canlog.FrameBatch` dtypes, expected bogie as an array or a
+        scalar); the state is not changed."""
         from .canlog import FrameBatch
 
         e = FrameBatch.empty()
-        z = np.zeros(0, np.int64)
-        self._decode(z, z, np.zeros(0, np.bool_), z, z, e.data, self._fids, self._dids, self._scale, self.ncol,
-                     self._crc_table, z.copy(), z.copy(), z.copy(), np.zeros(0, np.uint8),
-                     np.zeros((0, self.max_nch)))
+        self._call_push(e, self._no_exp, -1, 0.0, 0.0)
         self._run(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, self.max_nch)),
-                  np.zeros(0, np.uint8), np.zeros(0, np.bool_), False)
+                  np.zeros(0, np.uint8), np.zeros(0, np.bool_), np.zeros(0), False)
 
     # -- main entry points -------------------------------------------------------------------
-    def push(self, batch, expected_bogie=-1) -> list[TickBlock]:
-        """Add a :class:`~locomon_edge.canlog.FrameBatch`; returns the blocks completed by it."""
+    def push(self, batch, expected_bogie=-1, arrival: tuple[float, float] | None = None) -> list[TickBlock]:
+        """Add a :class:`~locomon_edge.canlog.FrameBatch`; returns the blocks completed by it.
+
+        ``arrival`` = (a0, k): frame i arrived at ``a0 + k * timestamp[i]`` on the caller's
+        latency clock (replay: its due time; a bus read: (time the reader saw it, 0)); kept per
+        tick for :meth:`first_arrival`. None: 0 (no latency figures)."""
         n = len(batch)
         if n == 0:
             return []
         self.frames_total += n
-        per_bus = np.bincount(batch.channel.astype(np.int64) + 1)
-        for bus in np.flatnonzero(per_bus).tolist():
-            self.frames_by_bus[bus - 1] = self.frames_by_bus.get(bus - 1, 0) + int(per_bus[bus])
-        exp = np.ascontiguousarray(np.broadcast_to(np.asarray(expected_bogie, np.int64), (n,)))
-        bogie = np.empty(n, np.int64)
-        reason = np.empty(n, np.int64)
-        counter = np.zeros(n, np.int64)
-        status = np.zeros(n, np.uint8)
-        vals = np.empty((n, self.max_nch), np.float64)
-        self._decode(batch.arbitration_id.astype(np.int64), batch.dlc.astype(np.int64), batch.is_fd.astype(np.bool_),
-                     batch.flags.astype(np.int64), exp, np.ascontiguousarray(batch.data, np.uint8), self._fids,
-                     self._dids, self._scale, self.ncol, self._crc_table, bogie, reason, counter, status, vals)
-        counts = np.bincount(reason, minlength=len(BAD_REASONS) + 1)
-        for k, name in enumerate(BAD_REASONS):
-            self.bad[name] += int(counts[k + 1])
-        sel = np.flatnonzero(reason == 0)
-        if sel.size == 0:
+        if n > self._scap:
+            self._grow_scratch(max(n, 2 * self._scap))
+        if isinstance(expected_bogie, np.ndarray) and expected_bogie.ndim == 1:
+            exp, exp_scalar = expected_bogie, -1
+            if exp.dtype != np.int64:
+                exp = exp.astype(np.int64)
+            if exp.shape[0] != n:
+                raise ValueError(f"expected_bogie has {exp.shape[0]} entries for {n} frames")
+        else:
+            exp, exp_scalar = self._no_exp, int(expected_bogie)
+        a0, ak = (0.0, 0.0) if arrival is None else arrival
+        g, k, m, nblk, other = self._call_push(batch, exp, exp_scalar, float(a0), float(ak))
+        if other:
+            ch = np.asarray(batch.channel, np.int64)
+            outside = (ch < -1) | (ch >= N_BUS_COUNTS - 1)
+            for bus, c in zip(*np.unique(ch[outside], return_counts=True)):
+                self._other_buses[int(bus)] = self._other_buses.get(int(bus), 0) + int(c)
+        blocks = self._blocks(m, nblk)
+        if k < g:  # the outputs filled up (a long gap bridged in one batch): go on from frame k
+            sc = self._scratch
+            blocks += self._run(sc[1][k:g], sc[3][k:g], sc[6][k:g], sc[5][k:g], sc[4][k:g], sc[8][k:g], sc[7][k:g],
+                                False)
+        return blocks
+
+    def _call_push(self, batch, exp, exp_scalar, a0, ak):
+        sc = self._scratch
+        data = batch.data
+        if data.dtype != np.uint8 or data.ndim != 2:
+            data = np.ascontiguousarray(data, np.uint8).reshape(len(batch), -1)
+        return self._push_kernel(
+            batch.timestamp, batch.channel, batch.arbitration_id, batch.is_fd, batch.dlc, batch.flags, data,
+            exp, exp_scalar, a0, ak, self._fids, self._dids, self._scale, self._crc_table, self.bus_counts,
+            self.bad_counts, sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8],
+            self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
+            self.last_values, self.run_missing, self.last_idx, self.last_t,
+            self.cand_valid, self.cand_idx, self.cand_t, self.cand_status, self.cand_fault, self.cand_values,
+            self.cand_arr, self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx,
+            self.ring_emitted_valid, self.ring_arrival, self.arrival_by_index, *self._out, self._cuts)
+
+    def _blocks(self, m: int, nblk: int) -> list[TickBlock]:
+        """Copies of the ``m`` ticks just written to the outputs, cut at ``self._cuts``."""
+        if m == 0:
             return []
-        return self._run(bogie[sel], counter[sel], np.asarray(batch.timestamp, np.float64)[sel],
-                         vals[sel], status[sel], (status[sel] & FAULT_BITS) != 0, False)
+        oi, ov, ova, ost, ore = self._out
+        if nblk == 1:
+            return [TickBlock(oi[:m].copy(), ov[:m].copy(), ova[:m].copy(), ost[:m].copy(), bool(ore[0]))]
+        e = self._cuts[: nblk + 1].tolist()
+        return [TickBlock(oi[a:b].copy(), ov[a:b].copy(), ova[a:b].copy(), ost[a:b].copy(), bool(ore[a]))
+                for a, b in zip(e[:-1], e[1:])]
 
     def flush(self) -> list[TickBlock]:
         """Emit every pending tick (end of a recording)."""
         return self._run(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, self.max_nch)),
-                         np.zeros(0, np.uint8), np.zeros(0, np.bool_), True)
+                         np.zeros(0, np.uint8), np.zeros(0, np.bool_), np.zeros(0), True)
 
-    def _run(self, bogie, counter, t, vals, status, fault, flush) -> list[TickBlock]:
+    def _run(self, bogie, counter, t, vals, status, fault, arr, flush) -> list[TickBlock]:
         n = bogie.shape[0]
-        s = self.settings
-        nb = len(self.bogies)
         blocks: list[TickBlock] = []
         start = 0
-        if getattr(self, "_out", None) is None:
-            cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
-            self._out = (
-                np.empty(cap, np.int64),
-                np.empty((cap, self.n_channels), np.float64),
-                np.empty((cap, nb), np.bool_),
-                np.empty((cap, nb), np.uint8),
-                np.empty(cap, np.bool_),
-            )
         out_idx, out_values, out_valid, out_status, out_reset = self._out
         while True:
             k, m = self._kernel(
-                bogie[start:], counter[start:], t[start:], vals[start:], status[start:], fault[start:], flush,
-                self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
+                bogie[start:], counter[start:], t[start:], vals[start:], status[start:], fault[start:], arr[start:],
+                flush, self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
                 self.last_values, self.run_missing, self.last_idx, self.last_t,
                 self.cand_valid, self.cand_idx, self.cand_t, self.cand_status, self.cand_fault, self.cand_values,
-                self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx, self.ring_emitted_valid,
+                self.cand_arr, self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx,
+                self.ring_emitted_valid, self.ring_arrival, self.arrival_by_index,
                 out_idx, out_values, out_valid, out_status, out_reset,
             )
             blocks.extend(_split(out_idx[:m], out_values[:m], out_valid[:m], out_status[:m], out_reset[:m]))

@@ -43,6 +43,27 @@ CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
 """
 
 
+def npz_bytes(arrays: dict) -> bytes:
+    """``arrays`` as .npz bytes (``np.load`` reads them): int16 members (a raw window's counts, noise
+    that deflate shrank by 5 % for ~120 ms of writer CPU per 30-s window) stored, the others
+    (sample index, scale) deflated at level 1. Raw windows are rare in service; the CPU is not."""
+    import zipfile
+
+    from numpy.lib import format as npformat
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
+        for name, a in arrays.items():
+            a = np.asanyarray(a)
+            member: str | zipfile.ZipInfo = f"{name}.npy"  # deflated (the archive's default)
+            if a.dtype == np.int16:
+                member = zipfile.ZipInfo(member, date_time=time.localtime()[:6])
+                member.compress_type = zipfile.ZIP_STORED
+            with zf.open(member, "w", force_zip64=True) as f:
+                npformat.write_array(f, a, allow_pickle=False)
+    return buf.getvalue()
+
+
 def _malloc_trim() -> None:
     """Hand freed heap memory back to the OS (glibc): a raw window's npz compression on the writer
     thread left ~19 MiB resident in that thread's malloc arena after it was freed."""
@@ -165,10 +186,8 @@ class Outbox:
                                         " VALUES (?,?,?,?,?,?)", it[1:])
                             self.written += 1
                         elif op == "raw":
-                            buf = io.BytesIO()
-                            np.savez_compressed(buf, **it[5])
                             con.execute("INSERT OR REPLACE INTO raw_windows VALUES (?,?,?,?,?)",
-                                        (*it[1:5], buf.getvalue()))
+                                        (*it[1:5], npz_bytes(it[5])))
                         elif op == "ack":
                             con.execute("UPDATE records SET acked=1 WHERE seq<=? AND acked=0", (it[1],))
                         elif op == "reserve":

@@ -54,6 +54,9 @@ class Processing:
         self.sample_index = -1
         self._version = 0  # bumped whenever the core state changes (estimates cache key)
         self._cached: tuple[int, int, list] | None = None  # (version, sample_index, estimates)
+        self._col_of = {c.name: j for j, c in enumerate(config.vehicle.channels_all)}
+        self._masked: list[int] = []  # columns masked in the last block (confirmed sensor faults)
+        self._mask_for: dict = {}  # the faults those columns were computed from
 
     def step(self, block) -> None:
         self._version += 1
@@ -79,10 +82,13 @@ class Processing:
 
             self._snapshots = deque(maxlen=int(self.sensors.limits.raise_windows) + 1)
             self._known_faults: set[str] = set()
-            self._col_of = {c.name: j for j, c in enumerate(self.config.vehicle.channels_all)}
-        faults = set(self.report.faults) if self.report is not None else set()
-        new = faults - self._known_faults
-        self._known_faults = faults
+        faults = self.report.faults if self.report is not None else None
+        if not faults and not self._known_faults:  # the usual case: no fault before or now
+            new = ()
+        else:
+            faults = set(faults or ())
+            new = faults - self._known_faults
+            self._known_faults = faults
         if new and len(self._snapshots) >= self.sensors.limits.raise_windows:
             cols = {self._col_of[ch] for ch in new if ch in self._col_of}
             snap = self._snapshots[-int(self.sensors.limits.raise_windows)]
@@ -102,13 +108,17 @@ class Processing:
         the modules reading them are gated (their estimates freeze) until the sensor recovers; the
         sensor monitor keeps seeing the real values to notice the recovery."""
         faults = self.report.faults if self.report is not None else None
-        if getattr(self, "_col_of", None) is None:
-            self._col_of = {c.name: j for j, c in enumerate(self.config.vehicle.channels_all)}
-        cols = sorted({self._col_of[ch] for ch in faults or () if ch in self._col_of})
-        # the filters restart when a channel is masked or comes back (the held value of a faulty
-        # channel would otherwise step back to the real one through the chain)
-        changed = cols != getattr(self, "_masked", [])
-        self._masked = cols
+        if not faults and not self._masked:  # the usual case: nothing masked before or now
+            return block
+        if faults == self._mask_for:
+            cols, changed = self._masked, False
+        else:
+            self._mask_for = dict(faults or {})
+            cols = sorted({self._col_of[ch] for ch in faults or () if ch in self._col_of})
+            # the filters restart when a channel is masked or comes back (the held value of a faulty
+            # channel would otherwise step back to the real one through the chain)
+            changed = cols != self._masked
+            self._masked = cols
         if not cols and not changed:
             return block
         values = np.array(block.values, dtype=np.float64, copy=True)

@@ -157,7 +157,8 @@ class Daemon:
         self.consecutive_errors = 0
         self.restore_info = {"restored": False, "reason": "not tried"}
         self.last_checkpoint_utc = None
-        self._latencies: list[float] = []
+        self._latencies: list[float] = []  # per block: its earliest frame's arrival -> core stepped
+        self._latencies_last: list[float] = []  # per block: its last tick's arrival -> core stepped
         self._frames_since = 0
         self._pending_raw: list[tuple[int, int, int]] = []  # (alarm seq, first, last sample)
         self._last_active_json = None
@@ -183,8 +184,6 @@ class Daemon:
         self.n_channels = self.assembler.n_channels
         self._scale = np.concatenate([self.codec.layouts[b.name].scale for b in self.vehicle.bogies])
         self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate), self._scale)
-        self._arrival = np.zeros(8192)  # monotonic time at which the head reached each sample index
-        self._arrival_head = None
 
     def _warm_up(self) -> float:
         """Compile or load every numba kernel on throwaway objects before READY=1."""
@@ -369,32 +368,46 @@ class Daemon:
         return t0 + (sample_index - idx0) / self.rate
 
     # -- the 1 kHz path ---------------------------------------------------------------------------
-    def on_frames(self, batch, expected_bogie) -> None:
-        """Handler of every source (loop thread): assemble, step the core, diagnose on sample time."""
-        t_arr = time.monotonic()
+    def on_frames(self, batch, expected_bogie, arrival: tuple[float, float] | None = None) -> None:
+        """Handler of every source (loop thread): assemble, step the core, diagnose on sample time.
+
+        ``arrival`` = (a0, k): frame i arrived at ``a0 + k * timestamp[i]`` (``time.monotonic``;
+        see :mod:`.sources`); None = now. The latency of a block is measured from its earliest
+        frame's arrival to the core state that includes it (``latency_ms`` in health)."""
+        if arrival is None:
+            arrival = (time.monotonic(), 0.0)
         self._frames_since += len(batch)
         try:
-            blocks = self.assembler.push(batch, expected_bogie)
-            head = self.assembler.head_index
+            asm = self.assembler
+            blocks = asm.push(batch, expected_bogie, arrival)
+            head = asm.head_index
             if head is not None:
                 if self._index_floor is not None:
                     self._choose_index_offset(head)
                 head += self._index_offset
-            if self._resume_after is not None or self._index_offset:
+                if self._utc_anchor is None:
+                    self._utc_anchor = (head, float(batch.timestamp.max()))
+            if blocks and (self._resume_after is not None or self._index_offset):
                 blocks = self._continue_index(blocks)
             blocks = self.grid.push(blocks)
-            if head is not None:
-                self._mark_arrival(head, t_arr, float(batch.timestamp.max()))
-            for blk in self._at_diagnosis_instants(blocks):
-                if blk.reset:
-                    self._utc_anchor = None
-                    self._mark_arrival(head, t_arr, float(batch.timestamp.max()))
-                self.processing.step(blk)
-                self.raw.add(blk)
-                last = int(blk.sample_index[-1])
-                self._latencies.append(time.monotonic() - self._arrival[last % self._arrival.shape[0]])
-                if self.processing.due():
-                    self._diagnose()
+            if blocks:
+                proc, lat, lat_last = self.processing, self._latencies, self._latencies_last
+                for blk in self._at_diagnosis_instants(blocks):
+                    if blk.reset:
+                        self._utc_anchor = (head, float(batch.timestamp.max()))
+                    proc.step(blk)
+                    self.raw.add(blk)
+                    now = time.monotonic()
+                    idx = blk.sample_index
+                    first, last = int(idx[0]), int(idx[-1])
+                    a = asm.first_arrival(first, last)
+                    if a < now + 1.0:  # inf: no frame in the block (bridged only)
+                        lat.append(now - a)
+                        a = asm.arrival_of(last)
+                        if a < now + 1.0:
+                            lat_last.append(now - a)
+                    if proc.due():
+                        self._diagnose()
             if self._pending_raw:
                 self._capture_raw()
             if self.first_estimate_published_at is None and self.link is not None and self.processing.sample_index >= 0:
@@ -410,21 +423,19 @@ class Daemon:
 
     def _at_diagnosis_instants(self, blocks):
         """Blocks cut at the diagnosis instants, so that a block merged from several grid cells
-        (a backlog, a max-speed replay) is diagnosed at the same samples as live frames are."""
+        (a backlog, a max-speed replay) is diagnosed at the same samples as live frames are. A
+        block that cannot hold an instant before its last tick (instant m lies in
+        [m * interval, m * interval + grid - 1]) is passed as it is."""
+        iv, gr = self.processing.interval, self.grid.ticks
+        out = []
         for blk in blocks:
-            yield from split_at_diagnosis_instants(blk, self.processing.interval, self.grid.ticks)
-
-    def _mark_arrival(self, head: int, t_arr: float, t_frame: float) -> None:
-        if self._utc_anchor is None:
-            self._utc_anchor = (head, t_frame)
-        prev = self._arrival_head
-        n = self._arrival.shape[0]
-        if prev is None or head - prev >= n or head < prev:
-            self._arrival[:] = t_arr
-        elif head > prev:
-            idx = np.arange(prev + 1, head + 1) % n
-            self._arrival[idx] = t_arr
-        self._arrival_head = head if prev is None else max(prev, head)
+            idx = blk.sample_index
+            first, last = int(idx[0]), int(idx[-1])
+            if iv <= 0 or (last - 1) // iv < -(-(first - gr + 1) // iv):
+                out.append(blk)
+            else:
+                out.extend(split_at_diagnosis_instants(blk, iv, gr))
+        return out
 
     def _diagnose(self) -> None:
         si = self.processing.sample_index
@@ -525,7 +536,8 @@ class Daemon:
         cpu = os.times()
         cpu_s = cpu.user + cpu.system
         lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(0)
-        self._latencies = []
+        lat_last = np.array(self._latencies_last) * 1e3 if self._latencies_last else np.zeros(0)
+        self._latencies, self._latencies_last = [], []
         body = {
             "uptime_s": round(now - self.t_start, 3),
             "utc": time.time(),
@@ -534,12 +546,11 @@ class Daemon:
             "frame_rate_hz": round(self._frames_since / dt, 1),
             "cpu_pct": round(100.0 * (cpu_s - self._health_cpu) / dt, 2),
             "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
-            "latency_ms": {
-                "p50": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
-                "p99": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
-                "max": round(float(lat.max()), 3) if lat.size else None,
-                "n": int(lat.size),
-            },
+            # per block since the last heartbeat: its earliest frame's arrival (replay: due time; bus:
+            # socket first seen readable) to the core state that includes it (the block's worst frame)
+            "latency_ms": _stats_ms(lat),
+            # the same from the arrival of the block's last tick (the figure before 2026-12-13)
+            "latency_last_sample_ms": _stats_ms(lat_last),
             "loop_lag_ms": round(self._loop_lag * 1e3, 3),
             "assembler": self.assembler.health(),
             "implausible_frames": implausible_frames(self.processing.core),
@@ -714,11 +725,13 @@ class Daemon:
             self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
             if self.opts.replay:
                 bus_to_bogie = {bus_number(b.bus): i for i, b in enumerate(self.vehicle.bogies)}
-                self.replay = ReplaySource(self.opts.replay, self.on_frames, bus_to_bogie, self.opts.speed)
+                self.replay = ReplaySource(self.opts.replay, self.on_frames, bus_to_bogie, self.opts.speed,
+                                           with_arrival=True)
             else:
                 for i, b in enumerate(self.vehicle.bogies):
                     iface = self.opts.buses.get(b.name, b.bus)
-                    src = SocketCanSource(iface, i, self.on_frames, d.max_frames_per_read, d.bus_timeout_ms / 1000)
+                    src = SocketCanSource(iface, i, self.on_frames, d.max_frames_per_read, d.bus_timeout_ms / 1000,
+                                          with_arrival=True)
                     src.open(loop)
                     self.sources.append(src)
             self.notifier.ready(f"running ({'replay' if self.replay else 'socketcan'})")
@@ -776,6 +789,15 @@ class Daemon:
                 self.link.close()
             self.notifier.close()
             log.info("stopped")
+
+
+def _stats_ms(lat: np.ndarray) -> dict:
+    return {
+        "p50": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+        "p99": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
+        "max": round(float(lat.max()), 3) if lat.size else None,
+        "n": int(lat.size),
+    }
 
 
 def _copy_arrays(obj):

@@ -1,7 +1,10 @@
 """Frame sources of the daemon: SocketCAN buses (event-loop readers) and a recorded log (replay).
 
 Both hand :class:`~locomon_edge.canlog.FrameBatch` es to the same ``handler(batch, expected_bogie)``
-on the loop thread, so live and replay share one path after this module.
+on the loop thread, so live and replay share one path after this module. With ``with_arrival``
+the handler also gets ``arrival = (a0, k)``: frame i arrived at ``a0 + k * timestamp[i]`` on the
+loop's clock (``time.monotonic``), the start of the latency a frame's sample sees: a replayed
+frame at its due time, a bus frame when the loop first saw its socket readable.
 
 SocketCAN: python-can opens each bus (CAN FD, error frames on) and the loop's ``add_reader`` on
 its socket drains the kernel queue without a thread. Reads are coalesced: a readable socket is
@@ -71,8 +74,10 @@ class SocketCanSource:
     """One bogie's bus. ``handler(batch, expected_bogie)`` is called on the loop thread."""
 
     def __init__(self, iface: str, bogie_index: int, handler, max_per_read: int = 512, timeout_s: float = 2.0,
-                 coalesce_s: float = 0.005):
+                 coalesce_s: float = 0.005, with_arrival: bool = False):
         self.iface = iface
+        self.with_arrival = bool(with_arrival)
+        self._seen_at: float | None = None  # loop time the socket was first seen readable (pending frames)
         self.coalesce_s = float(coalesce_s)  # 0: read as soon as readable
         self._drain_handle: asyncio.TimerHandle | None = None
         self.bogie_index = bogie_index
@@ -157,6 +162,7 @@ class SocketCanSource:
             return
         if self._drain_handle is not None:
             return
+        self._seen_at = self.loop.time()
         # let the frames gather until the next grid point (both buses share it: one wake-up)
         try:
             self.loop.remove_reader(self.sock.fileno())
@@ -169,6 +175,7 @@ class SocketCanSource:
     def _coalesced_drain(self) -> None:
         self._drain_handle = None
         if self.sock is None:
+            self._seen_at = None
             return
         self._drain()
         if self.sock is not None:  # not closed by a read error: wait for the next frames
@@ -183,11 +190,14 @@ class SocketCanSource:
         if self.sock is None:
             return 0
         total = 0
-        while True:
-            n = self._read_some()
-            total += n
-            if n < self.max_per_read or self.sock is None:
-                return total
+        try:
+            while True:
+                n = self._read_some()
+                total += n
+                if n < self.max_per_read or self.sock is None:
+                    return total
+        finally:
+            self._seen_at = None
 
     def _read_some(self) -> int:
         n = 0
@@ -217,7 +227,11 @@ class SocketCanSource:
             batch = parse_raw_frames(self.buf, self.sizes[:n], time.time(), self.bus_no)
             if batch.flags.any():
                 self._error_frames(batch)
-            self.handler(batch, self.bogie_index)
+            if self.with_arrival:
+                seen = self._seen_at if self._seen_at is not None else now
+                self.handler(batch, self.bogie_index, (seen, 0.0))
+            else:
+                self.handler(batch, self.bogie_index)
         if err is not None:
             self.errors += 1
             if self.state == "open":
@@ -313,8 +327,10 @@ class ReplaySource:
     read batch. A late slice is handed over at once, with the loop's other work in between."""
 
     def __init__(self, path: str | Path, handler, bus_to_bogie: dict[int, int], speed: float | None = 1.0,
-                 slice_s: float = 0.01, read_frames: int = 1024):
+                 slice_s: float = 0.01, read_frames: int = 1024, with_arrival: bool = False):
         self.path = Path(path)
+        self.with_arrival = bool(with_arrival)
+        self._t0: float | None = None
         self.handler = handler
         self.bus_to_bogie = bus_to_bogie
         self.speed = speed
@@ -342,7 +358,7 @@ class ReplaySource:
                 batch = FrameBatch.concat([carry, batch])
                 carry = None
             if t0 is None:
-                t0 = float(batch.timestamp[0])
+                t0 = self._t0 = float(batch.timestamp[0])
             exp = self._expected(batch.channel)
             cell = np.floor((batch.timestamp - t0) / self.slice_s).astype(np.int64)
             cuts = np.flatnonzero(cell[1:] != cell[:-1]) + 1
@@ -363,7 +379,10 @@ class ReplaySource:
             for batch in iter_frame_batches(self.path, 512):
                 self.frames += len(batch)
                 self.slices += 1
-                self.handler(batch, self._expected(batch.channel))
+                if self.with_arrival:
+                    self.handler(batch, self._expected(batch.channel), (loop.time(), 0.0))
+                else:
+                    self.handler(batch, self._expected(batch.channel))
                 await asyncio.sleep(0)
             self.done = True
             return
@@ -371,6 +390,8 @@ class ReplaySource:
         slices = self._slices()
         wall0 = loop.time()
         handle = None
+        per_s = 1.0 / self.speed
+        handler, with_arrival = self.handler, self.with_arrival
 
         def fire(part=None, exp=None) -> None:
             nonlocal handle
@@ -379,7 +400,10 @@ class ReplaySource:
                 if part is not None:
                     self.frames += len(part)
                     self.slices += 1
-                    self.handler(part, exp)
+                    if with_arrival:  # frame i was due at wall0 + (t_i - t0) / speed
+                        handler(part, exp, (wall0 - self._t0 * per_s, per_s))
+                    else:
+                        handler(part, exp)
                 item = next(slices, None)
                 if item is None:
                     self.done = True

@@ -424,3 +424,52 @@ def test_a_silent_bus_stops_holding_back_the_other(setup):
     # tick 500 (first without B) was emitted about 0.5 s of arrival time later, not at the end
     first_after = min(k for k in emitted_at if k >= 65000 + 500)
     assert emitted_at[first_after] <= 500 + 500 + 50
+
+
+def test_one_huge_batch_equals_small_pushes(setup):
+    """A batch whose ticks overflow the output buffer (12 000 ticks in one push, with a gap and
+    bad frames) gives the same blocks, counters and arrivals as small pushes of the same frames."""
+    _, codec = setup
+    batch, _ = make_stream(codec, 12000, seed=5)
+    keep = np.ones(len(batch), bool)
+    keep[9000:9300] = False  # a vehicle-wide gap of 150 ticks (a reset)
+    b = batch.take(keep)
+    b.data = b.data.copy()
+    b.data[[10, 20001], 5] ^= 0x01  # two CRC failures
+    whole, parts = new(setup), new(setup)
+    got = merge(whole.push(b, arrival=(5.0, 2.0)) + whole.flush())
+    ref = []
+    for i in range(0, len(b), 20):
+        ref += parts.push(b.take(slice(i, i + 20)), arrival=(5.0, 2.0))
+    ref = merge(ref + parts.flush())
+    assert len(got) == len(ref) == 2 and [x.reset for x in got] == [x.reset for x in ref]
+    for x, y in zip(cat(got), cat(ref)):
+        np.testing.assert_array_equal(x, y)
+    assert whole.health() == parts.health() and whole.health()["bad_frames"]["crc"] == 2
+    np.testing.assert_array_equal(whole.arrival_by_index, parts.arrival_by_index)
+
+
+def test_first_arrival_is_the_earliest_frame_of_the_ticks(setup):
+    """Each tick keeps its earliest frame's arrival (a0 + k * timestamp); a block's worst frame is
+    the earliest over its ticks; a tick without frames (bridged) has none (inf)."""
+    _, codec = setup
+    batch, _ = make_stream(codec, 200, start_counter=0, t0=100.0)
+    keep = ~((np.arange(len(batch)) >= 2 * 50) & (np.arange(len(batch)) < 2 * 53))  # ticks 50-52 lost
+    b = batch.take(keep)
+    asm = new(setup)
+    blocks = []
+    for i in range(0, len(b), 20):
+        part = b.take(slice(i, i + 20))
+        blocks += asm.push(part, arrival=(7.0 + i, 0.5))  # a0 differs per push: order by push and time
+    idx = np.concatenate([x.sample_index for x in blocks])
+    assert idx[0] == 0 and len(idx) > 150
+    for tick in (0, 10, 49, 53, 120):
+        sel = np.flatnonzero(np.round((b.timestamp - 100.0) * RATE).astype(int) == tick)
+        want = min(7.0 + (i // 20) * 20 + 0.5 * b.timestamp[i] for i in sel)
+        assert asm.arrival_of(tick) == pytest.approx(want, abs=1e-9)
+    assert np.isinf(asm.arrival_of(51))
+    assert asm.first_arrival(45, 60) == pytest.approx(min(asm.arrival_of(t) for t in range(45, 61)))
+    assert asm.first_arrival(50, 52) == np.inf
+    plain = new(setup)
+    plain.push(b)
+    assert plain.arrival_of(10) == 0.0  # no arrival clock given

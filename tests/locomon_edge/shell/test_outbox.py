@@ -165,3 +165,33 @@ def test_depot_catches_up_from_sequence_zero(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_raw_window_roundtrip_counts_stored_index_deflated(tmp_path):
+    """A raw window comes back from the outbox as an .npz np.load reads, bit for bit; the int16
+    counts are stored (deflate barely shrinks sensor noise and cost ~120 ms a window), the
+    sample index is deflated."""
+    import io
+    import zipfile
+
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    arrays = {"sample_index": np.arange(1000, 4000, dtype=np.int64),
+              "counts": rng.integers(-32768, 32767, (3000, 7)).astype(np.int16), "scale_m_s2": rng.random(7)}
+    ob = Outbox(tmp_path / "o.sqlite", settings())
+    seq = ob.append("alarm", "alarms/events", {"event": {}})  # a raw window follows its alarm record
+    ob.add_raw_window(seq, 1000, {"alarm_seq": seq}, arrays)
+    assert ob.flush()
+    meta, data = ob.read_raw_window(seq)
+    ob.close()
+    assert meta == {"alarm_seq": seq}
+    with np.load(io.BytesIO(data)) as z:
+        assert sorted(z.files) == sorted(arrays)
+        for k, v in arrays.items():
+            assert z[k].dtype == v.dtype
+            np.testing.assert_array_equal(z[k], v)
+    kinds = {i.filename: i.compress_type for i in zipfile.ZipFile(io.BytesIO(data)).infolist()}
+    assert kinds == {"sample_index.npy": zipfile.ZIP_DEFLATED, "counts.npy": zipfile.ZIP_STORED,
+                     "scale_m_s2.npy": zipfile.ZIP_DEFLATED}
+    assert len(data) < arrays["counts"].nbytes + 20_000  # the index compressed (24 kB raw)
