@@ -129,3 +129,28 @@ def test_fuzz_report_says_what_the_implausible_frames_did_by_reason(config, tmp_
     assert absurd["implausible_frames"] >= rep["implausible"]["absurd"]["frames"] // 2
     dup = rep["implausible"]["duplicate"]["counted"]
     assert dup["implausible_frames"] == 0 and dup["duplicates"] == rep["implausible"]["duplicate"]["frames"]
+
+
+def test_health_latency_is_from_a_blocks_earliest_frame(config, tmp_path, six_seconds):
+    """latency_ms: per block, its earliest frame's arrival (the source's clock) to the core state;
+    latency_last_sample_ms: from its last tick's. Frames 'arrived' at their due time of a replay
+    that started 2 s ago, fed in 10 ms slices: a 10-tick block's worst frame waited ~9 ms more than
+    its last one, and every latency includes the 2 s backlog."""
+    d = _daemon(config, tmp_path)
+    try:
+        frames = six_seconds.take(np.flatnonzero(six_seconds.timestamp < six_seconds.timestamp.min() + 1.0))
+        t0 = float(frames.timestamp.min())
+        wall0 = time.monotonic() - 2.0  # due times lie 1-2 s in the past: a replay running late
+        cell = np.floor((frames.timestamp - t0) / 0.01 + 1e-6).astype(np.int64)
+        for c in np.unique(cell):
+            part = frames.take(np.flatnonzero(cell == c))
+            d.on_frames(part, _expected(d, part), (wall0 - t0, 1.0))
+        h = d.health()
+        lat, last = h["latency_ms"], h["latency_last_sample_ms"]
+        assert lat["n"] == last["n"] >= 90
+        assert 1000.0 <= lat["p50"] <= 2500.0
+        gap = lat["p50"] - last["p50"]
+        assert 8.0 <= gap <= 10.5  # the 10-tick block's first tick was due 9 ms before its last
+        assert d.health()["latency_ms"]["n"] == 0  # reset at each heartbeat
+    finally:
+        d.outbox.close()

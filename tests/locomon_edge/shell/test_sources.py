@@ -250,3 +250,81 @@ def test_reads_are_coalesced_on_a_shared_grid_of_loop_time():
     t0 = [t for t, bg, _ in calls if bg == 0]
     t1 = [t for t, bg, _ in calls if bg == 1]
     assert len(t0) == len(t1) and all(abs(x - y) < 0.001 for x, y in zip(t0, t1))  # one wake for both buses
+
+
+def test_replay_arrival_is_each_frames_due_time(tmp_path):
+    """With with_arrival, the handler gets (a0, k) with a0 + k * t = the frame's due time on the
+    loop clock, wall0 + (t - t0) / speed: the first frame of a slice is due a slice earlier than the
+    handover (the latency it sees), the last one at or before the handover."""
+    import asyncio
+    import time
+
+    from locomon_edge.canlog import read_frames
+    from locomon_edge.shell.sources import ReplaySource
+
+    from .conftest import synthetic_recording
+
+    log = synthetic_recording(tmp_path / "r.blf", 0.4)
+    rec0 = float(read_frames(log).timestamp[0])
+    speed = 2.0
+    calls = []
+
+    async def main():
+        src = ReplaySource(log, lambda b, e, arr: calls.append((time.monotonic(), b, arr)), {0: 0, 1: 1}, speed,
+                           with_arrival=True)
+        t0 = asyncio.get_running_loop().time()
+        await src.run()
+        return t0
+
+    t0 = asyncio.run(main())
+    assert len(calls) >= 30
+    for t_call, b, (a0, k) in calls:
+        assert k == 1.0 / speed
+        due = a0 + k * b.timestamp
+        # wall0 is taken just after t0, in the same loop callback
+        np.testing.assert_allclose(due - t0, (b.timestamp - rec0) / speed, atol=0.003)
+        assert due[-1] <= t_call + 1e-6 and t_call - due[0] >= (b.timestamp[-1] - b.timestamp[0]) / speed - 1e-6
+
+
+def test_bus_arrival_is_when_the_socket_was_first_seen_readable():
+    """A coalesced read hands the frames over at the next 5 ms grid point with the loop time the
+    socket first became readable (before the handover); without with_arrival the handler gets two
+    arguments as before."""
+    import asyncio
+    import socket
+
+    got, plain = [], []
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    src = SocketCanSource("vcan0", 0, handler=None, coalesce_s=0.005, timeout_s=5.0, with_arrival=True)
+    src.handler = lambda batch, bogie, arr: got.append((src.loop.time(), len(batch), arr))
+    a2, b2 = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    src2 = SocketCanSource("vcan1", 1, handler=lambda batch, bogie: plain.append(len(batch)), coalesce_s=0.005)
+
+    async def scenario():
+        loop = asyncio.get_running_loop()
+        for s_, sock in ((src, a), (src2, a2)):
+            sock.setblocking(False)
+            s_.loop, s_.sock, s_.state = loop, sock, "open"
+        b.send(raw(0x110, bytes([0]) * 64))
+        seen = loop.time()
+        src._on_readable()  # the loop sees the socket readable: the read is due at the next grid point
+        for k in range(1, 6):
+            b.send(raw(0x110, bytes([k]) * 64))
+        for k in range(6):
+            b2.send(raw(0x120, bytes([k]) * 64))
+        src2._on_readable()
+        for _ in range(100):
+            await asyncio.sleep(0.002)
+            if sum(n for _, n, _ in got) == 6 and sum(plain) == 6:
+                break
+        src.close()
+        src2.close()
+        return seen
+
+    seen = asyncio.run(scenario())
+    for s_ in (a, b, a2, b2):
+        s_.close()
+    assert sum(n for _, n, _ in got) == 6 and sum(plain) == 6
+    t_call, _, (a0, k) = got[0]
+    assert k == 0.0 and seen <= a0 <= seen + 0.001 and t_call >= a0
+    assert src._seen_at is None  # cleared after the read
