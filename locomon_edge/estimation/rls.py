@@ -122,30 +122,38 @@ C_BCRATIO = 6  # bias compensation: min pivot ratio compensated / plain
 CFG_LEN = 8
 
 
-CHUNK = 64  # ticks per inner chunk (the transposed copy stays in L1)
-TBUF_ROWS_EXTRA = 5  # tbuf rows besides the x rows padded to a multiple of 4: e, w, c, 2 scratch
+CHUNK = 128  # ticks per inner chunk (the transposed copy stays in L1; a 100-tick block is one chunk)
+TBUF_LD = CHUNK + 8  # tbuf row length: not a power of two, so a tick's column of stores spreads over L1 sets
+TBUF_ROWS_EXTRA = 9  # tbuf rows besides the x rows padded to a multiple of 4: e, w, c, c y, w e, 4 scratch
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
 def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, theta_ref, g, stats, cw, tbuf):
     """Add ticks [start, stop) (k of them used) to J, Jsnap, b, g and the batch sums.
 
-    The used ticks are copied in chunks into a transposed buffer (tbuf rows 0..n-1: x, zero
-    rows up to npad = n rounded up to 4, then e, w, c and two scratch rows), so that J += sum_i c_i x_i x_i^T runs as n(n+1)/2
-    dot products over ticks (long, vectorised inner loops) instead of n short rank-1 loops.
-    fastmath here only allows re-association of these sums (no NaN/inf assumptions).
+    The used ticks are copied in chunks of up to CHUNK into a transposed buffer (tbuf rows
+    0..n-1: x, zero rows up to npad = n rounded up to 4, then TBUF_ROWS_EXTRA rows of per-tick
+    vectors), so that every sum over ticks is a long, vectorised inner loop: J += sum_i c_i x_i
+    x_i^T runs as 4 x 4 tiles of dot products over ticks (16 sums per pass, 8 loads for 16
+    multiply-adds, upper-triangle tiles only), and b, g and the residuals are done four rows
+    per pass. fastmath here only allows re-association of these sums (no NaN/inf assumptions).
     """
     n = X.shape[1]
     lam = cfg[C_LAM]
     # per-tick discount: tick i keeps weight w_i * lam^(number of used ticks after it)
     scale = 1.0
-    for i in range(stop - 1, start - 1, -1):
-        wi = w[i]
-        if wi > 0.0:
-            cw[i] = wi * scale
-            scale *= lam
-        else:
-            cw[i] = 0.0
+    if lam == 1.0:
+        for i in range(start, stop):
+            wi = w[i]
+            cw[i] = wi if wi > 0.0 else 0.0
+    else:
+        for i in range(stop - 1, start - 1, -1):
+            wi = w[i]
+            if wi > 0.0:
+                cw[i] = wi * scale
+                scale *= lam
+            else:
+                cw[i] = 0.0
     lamk = scale
     if lamk != 1.0:
         # J <- lam^k J + (1 - lam^k) J0 (regularised); the same for Jsnap, so that
@@ -166,11 +174,15 @@ def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, the
     be2 = stats[B_E2]
     bw = stats[B_W]
     npad = ((n + 3) // 4) * 4  # rows n..npad-1 of tbuf stay zero
-    ev = tbuf[npad]
-    wv = tbuf[npad + 1]
-    cv = tbuf[npad + 2]
-    cx = tbuf[npad + 3]
-    cx2 = tbuf[npad + 4]
+    ev = tbuf[npad]  # y, then the residual e = y - x theta_ref
+    wv = tbuf[npad + 1]  # w
+    cv = tbuf[npad + 2]  # c = discounted w
+    cy = tbuf[npad + 3]  # c y
+    we = tbuf[npad + 4]  # w e
+    a0 = tbuf[npad + 5]  # c x_r for the four rows of a tile row
+    a1 = tbuf[npad + 6]
+    a2 = tbuf[npad + 7]
+    a3 = tbuf[npad + 8]
     i = start
     while i < stop:
         # gather up to CHUNK used ticks
@@ -178,47 +190,87 @@ def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, the
         while i < stop and m < CHUNK:
             c = cw[i]
             if c != 0.0:
-                y = Y[i]
                 for r in range(n):
                     tbuf[r, m] = X[i, r]
-                ev[m] = y
+                ev[m] = Y[i]
                 wv[m] = w[i]
                 cv[m] = c
                 m += 1
             i += 1
         if m == 0:
             continue
-        # b += sum c y x  (before ev turns into residuals)
         for j in range(m):
-            cx[j] = cv[j] * ev[j]
-        for r in range(n):
-            s = 0.0
-            xr = tbuf[r]
+            cy[j] = cv[j] * ev[j]
+        # residuals e = y - X theta_ref, four rows per pass (padding rows are zero)
+        for r in range(0, npad, 4):
+            t0 = theta_ref[r]
+            t1 = theta_ref[r + 1] if r + 1 < n else 0.0
+            t2 = theta_ref[r + 2] if r + 2 < n else 0.0
+            t3 = theta_ref[r + 3] if r + 3 < n else 0.0
+            x0 = tbuf[r]
+            x1 = tbuf[r + 1]
+            x2 = tbuf[r + 2]
+            x3 = tbuf[r + 3]
             for j in range(m):
-                s += cx[j] * xr[j]
-            b[r] += s
-        # residuals e = y - X theta_ref
-        for r in range(n):
-            th = theta_ref[r]
-            xr = tbuf[r]
-            for j in range(m):
-                ev[j] -= xr[j] * th
-        # J += sum c x x^T (upper triangle) in 2 x 4 blocks: two rows (c*x_r, c*x_r+1) by four
-        # columns per pass, 6 loads for 8 multiply-adds; rows are padded with zeros to a
-        # multiple of 4 so there is no remainder loop; only upper-triangle entries are stored
-        for r in range(0, n, 2):
-            xr0 = tbuf[r]
-            xr1 = tbuf[r + 1]
+                ev[j] -= x0[j] * t0 + x1[j] * t1 + x2[j] * t2 + x3[j] * t3
+        for j in range(m):
+            e = ev[j]
+            wj = wv[j]
+            sw += cv[j]
+            bw += wj
+            be2 += wj * e * e
+            we[j] = wj * e
+        for r in range(0, npad, 4):
+            x0 = tbuf[r]
+            x1 = tbuf[r + 1]
+            x2 = tbuf[r + 2]
+            x3 = tbuf[r + 3]
+            # tile row r..r+3: c x_r, and b += sum c y x, g += sum w e x
+            sb0 = 0.0
+            sb1 = 0.0
+            sb2 = 0.0
+            sb3 = 0.0
+            sg0 = 0.0
+            sg1 = 0.0
+            sg2 = 0.0
+            sg3 = 0.0
             for j in range(m):
                 c = cv[j]
-                cx[j] = c * xr0[j]
-                cx2[j] = c * xr1[j]
-            q = (r // 4) * 4
-            while q < n:
-                x0 = tbuf[q]
-                x1 = tbuf[q + 1]
-                x2 = tbuf[q + 2]
-                x3 = tbuf[q + 3]
+                u = cy[j]
+                v = we[j]
+                y0 = x0[j]
+                y1 = x1[j]
+                y2 = x2[j]
+                y3 = x3[j]
+                a0[j] = c * y0
+                a1[j] = c * y1
+                a2[j] = c * y2
+                a3[j] = c * y3
+                sb0 += u * y0
+                sb1 += u * y1
+                sb2 += u * y2
+                sb3 += u * y3
+                sg0 += v * y0
+                sg1 += v * y1
+                sg2 += v * y2
+                sg3 += v * y3
+            b[r] += sb0
+            g[r] += sg0
+            if r + 1 < n:
+                b[r + 1] += sb1
+                g[r + 1] += sg1
+            if r + 2 < n:
+                b[r + 2] += sb2
+                g[r + 2] += sg2
+            if r + 3 < n:
+                b[r + 3] += sb3
+                g[r + 3] += sg3
+            # J[r..r+3, q..q+3] += sum c x_r x_q^T, upper-triangle tiles (q >= r)
+            for q in range(r, npad, 4):
+                v0 = tbuf[q]
+                v1 = tbuf[q + 1]
+                v2 = tbuf[q + 2]
+                v3 = tbuf[q + 3]
                 s00 = 0.0
                 s01 = 0.0
                 s02 = 0.0
@@ -227,56 +279,82 @@ def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, the
                 s11 = 0.0
                 s12 = 0.0
                 s13 = 0.0
+                s20 = 0.0
+                s21 = 0.0
+                s22 = 0.0
+                s23 = 0.0
+                s30 = 0.0
+                s31 = 0.0
+                s32 = 0.0
+                s33 = 0.0
                 for j in range(m):
-                    a0 = cx[j]
-                    a1 = cx2[j]
-                    v0 = x0[j]
-                    v1 = x1[j]
-                    v2 = x2[j]
-                    v3 = x3[j]
-                    s00 += a0 * v0
-                    s01 += a0 * v1
-                    s02 += a0 * v2
-                    s03 += a0 * v3
-                    s10 += a1 * v0
-                    s11 += a1 * v1
-                    s12 += a1 * v2
-                    s13 += a1 * v3
-                r1 = r + 1
-                if q >= r and q < n:
+                    p0 = a0[j]
+                    p1 = a1[j]
+                    p2 = a2[j]
+                    p3 = a3[j]
+                    z0 = v0[j]
+                    z1 = v1[j]
+                    z2 = v2[j]
+                    z3 = v3[j]
+                    s00 += p0 * z0
+                    s01 += p0 * z1
+                    s02 += p0 * z2
+                    s03 += p0 * z3
+                    s10 += p1 * z0
+                    s11 += p1 * z1
+                    s12 += p1 * z2
+                    s13 += p1 * z3
+                    s20 += p2 * z0
+                    s21 += p2 * z1
+                    s22 += p2 * z2
+                    s23 += p2 * z3
+                    s30 += p3 * z0
+                    s31 += p3 * z1
+                    s32 += p3 * z2
+                    s33 += p3 * z3
+                if q > r and q + 3 < n:  # an off-diagonal tile inside J: all 16
                     J[r, q] += s00
-                if q + 1 >= r and q + 1 < n:
                     J[r, q + 1] += s01
-                if q + 2 >= r and q + 2 < n:
                     J[r, q + 2] += s02
-                if q + 3 >= r and q + 3 < n:
                     J[r, q + 3] += s03
-                if r1 < n:
-                    if q >= r1 and q < n:
-                        J[r1, q] += s10
-                    if q + 1 >= r1 and q + 1 < n:
-                        J[r1, q + 1] += s11
-                    if q + 2 >= r1 and q + 2 < n:
-                        J[r1, q + 2] += s12
-                    if q + 3 >= r1 and q + 3 < n:
-                        J[r1, q + 3] += s13
-                q += 4
-        for j in range(m):
-            sw += cv[j]
-            bw += wv[j]
-            be2 += wv[j] * ev[j] * ev[j]
-            cx[j] = wv[j] * ev[j]
-        for r in range(n):
-            xr = tbuf[r]
-            s = 0.0
-            for j in range(m):
-                s += cx[j] * xr[j]
-            g[r] += s
+                    J[r + 1, q] += s10
+                    J[r + 1, q + 1] += s11
+                    J[r + 1, q + 2] += s12
+                    J[r + 1, q + 3] += s13
+                    J[r + 2, q] += s20
+                    J[r + 2, q + 1] += s21
+                    J[r + 2, q + 2] += s22
+                    J[r + 2, q + 3] += s23
+                    J[r + 3, q] += s30
+                    J[r + 3, q + 1] += s31
+                    J[r + 3, q + 2] += s32
+                    J[r + 3, q + 3] += s33
+                else:  # a diagonal tile or one crossing the padding: entries with r' <= q' < n
+                    _tile_add(J, n, r, q, 0, s00, s01, s02, s03)
+                    _tile_add(J, n, r, q, 1, s10, s11, s12, s13)
+                    _tile_add(J, n, r, q, 2, s20, s21, s22, s23)
+                    _tile_add(J, n, r, q, 3, s30, s31, s32, s33)
     stats[SW] = sw
     stats[B_E2] = be2
     stats[B_W] = bw
     stats[FILL] += k
     stats[N_USED] += k
+
+
+@njit(cache=True, inline="always")
+def _tile_add(J, n, r, q, a, s0, s1, s2, s3):
+    """J[r + a, q + c] += s_c for the entries of the upper triangle inside J."""
+    ra = r + a
+    if ra >= n:
+        return
+    if q >= ra and q < n:
+        J[ra, q] += s0
+    if q + 1 >= ra and q + 1 < n:
+        J[ra, q + 1] += s1
+    if q + 2 >= ra and q + 2 < n:
+        J[ra, q + 2] += s2
+    if q + 3 >= ra and q + 3 < n:
+        J[ra, q + 3] += s3
 
 
 @njit(cache=True)
@@ -345,7 +423,7 @@ def rls_update_block(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode):
     vecs (VEC_ROWS, n): theta (out), theta_ref, b, g, prior_info = 1/p0, prior_b =
     prior_info*theta0, sigma_xy, and workspaces; mats (MAT_ROWS, n, n): J, Jsnap (upper
     triangles), Omega, L, workspace, P, Sigma_xx; stats (STATS_LEN,);
-    cw (>= 2 n_ticks,) and tbuf (npad + 5, CHUNK) workspaces (npad = n rounded up to 4). A tick whose X or Y is not finite
+    cw (>= 2 n_ticks,) and tbuf (npad + TBUF_ROWS_EXTRA, TBUF_LD) workspaces (npad = n rounded up to 4). A tick whose X or Y is not finite
     is skipped and counted in stats[N_NONFINITE]. A negative or NaN weight refuses the
     whole block (returns -1, state untouched). (State is packed into few arrays
     because a jitted call costs ~0.1 us per argument.)
@@ -359,7 +437,7 @@ def rls_update_block(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode):
 
 @njit(cache=True)
 def _packed_len(n):
-    return CFG_LEN + STATS_LEN + VEC_ROWS * n + MAT_ROWS * n * n + (((n + 3) // 4) * 4 + TBUF_ROWS_EXTRA) * CHUNK
+    return CFG_LEN + STATS_LEN + VEC_ROWS * n + MAT_ROWS * n * n + (((n + 3) // 4) * 4 + TBUF_ROWS_EXTRA) * TBUF_LD
 
 
 def packed_layout(n: int) -> tuple[int, int, int, int, int, int]:
@@ -368,7 +446,7 @@ def packed_layout(n: int) -> tuple[int, int, int, int, int, int]:
     o_vecs = o_stats + STATS_LEN
     o_mats = o_vecs + VEC_ROWS * n
     o_tbuf = o_mats + MAT_ROWS * n * n
-    total = o_tbuf + (((n + 3) // 4) * 4 + TBUF_ROWS_EXTRA) * CHUNK
+    total = o_tbuf + (((n + 3) // 4) * 4 + TBUF_ROWS_EXTRA) * TBUF_LD
     return 0, o_stats, o_vecs, o_mats, o_tbuf, total
 
 
@@ -378,11 +456,11 @@ def _all_finite(X, Y, w):
     branch-free and re-associated (vectorised), so the usual all-finite block costs a fraction of the
     per-entry test. ``reassoc`` alone cannot fold x * 0 to 0 (that needs no-NaN/no-inf flags)."""
     acc = 0.0
-    for i in range(X.shape[0]):
-        a = Y[i] * 0.0 + w[i] * 0.0
-        for r in range(X.shape[1]):
-            a += X[i, r] * 0.0
-        acc += a
+    for i in range(Y.shape[0]):
+        acc += Y[i] * 0.0 + w[i] * 0.0
+    Xf = X.ravel()  # a view for the C-contiguous blocks of the hot paths: one long loop
+    for i in range(Xf.shape[0]):
+        acc += Xf[i] * 0.0
     return acc == 0.0
 
 
@@ -689,7 +767,7 @@ def rls_update_packed(X, Y, w, cw, buf, mode):
     stats = buf[o_stats:o_vecs]
     vecs = buf[o_vecs:o_mats].reshape((VEC_ROWS, n))
     mats = buf[o_mats:o_tbuf].reshape((MAT_ROWS, n, n))
-    tbuf = buf[o_tbuf:o_tbuf + (npad + TBUF_ROWS_EXTRA) * CHUNK].reshape((npad + TBUF_ROWS_EXTRA, CHUNK))
+    tbuf = buf[o_tbuf:o_tbuf + (npad + TBUF_ROWS_EXTRA) * TBUF_LD].reshape((npad + TBUF_ROWS_EXTRA, TBUF_LD))
     return _update_impl(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode)
 
 
@@ -708,7 +786,7 @@ def rls_update_slice(X, Y, w, cw, flat, offset, mode):
     stats = flat[o_stats:o_vecs]
     vecs = flat[o_vecs:o_mats].reshape((VEC_ROWS, n))
     mats = flat[o_mats:o_tbuf].reshape((MAT_ROWS, n, n))
-    tbuf = flat[o_tbuf:o_tbuf + (npad + TBUF_ROWS_EXTRA) * CHUNK].reshape((npad + TBUF_ROWS_EXTRA, CHUNK))
+    tbuf = flat[o_tbuf:o_tbuf + (npad + TBUF_ROWS_EXTRA) * TBUF_LD].reshape((npad + TBUF_ROWS_EXTRA, TBUF_LD))
     return _update_impl(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode)
 
 
@@ -796,7 +874,7 @@ class RecursiveLeastSquares:
         self.stats = self._buf[o_stats:o_vecs]
         self._vecs = self._buf[o_vecs:o_mats].reshape(VEC_ROWS, n)
         self._mats = self._buf[o_mats:o_tbuf].reshape(MAT_ROWS, n, n)
-        self._tbuf = self._buf[o_tbuf:].reshape(((n + 3) // 4) * 4 + TBUF_ROWS_EXTRA, CHUNK)
+        self._tbuf = self._buf[o_tbuf:].reshape(((n + 3) // 4) * 4 + TBUF_ROWS_EXTRA, TBUF_LD)
         self._theta = self._vecs[V_THETA]
         self._theta_ro = self._theta.view()  # read-only views handed out by .theta / .P
         self._theta_ro.flags.writeable = False
