@@ -178,7 +178,7 @@ class _Progress:
 
 def run_core(core, blocks, n_total: int, progress: bool = True, history_every_ticks: int = 100, motions=False,
              processing=None, events: list | None = None):
-    """Feed blocks to the core; returns (t_hist, est_hist {key: list}, n_ticks).
+    """Feed blocks to the core; returns (t_hist, est_hist {(bogie, module, name): array}, n_ticks).
 
     With ``processing`` (the daemon's chain: core + sensor monitor + diagnosis, see
     locomon_edge.shell.processing) the blocks go through it, the diagnosis runs at the same
@@ -192,7 +192,7 @@ def run_core(core, blocks, n_total: int, progress: bool = True, history_every_ti
         blocks = (part for blk in blocks for part in split_at_diagnosis_instants(blk, processing.interval, grid))
     bar = _Progress(n_total, progress)
     t_hist: list[float] = []
-    hist: dict = {}
+    rows: list = []
     since = 0
     fs = core.fs_hz
     n = 0
@@ -227,14 +227,14 @@ def run_core(core, blocks, n_total: int, progress: bool = True, history_every_ti
         if since >= history_every_ticks:
             since = 0
             t_hist.append((last - first + 1) / fs)
-            for e in core.estimates():
-                hist.setdefault((e.bogie, e.module, e.name), []).append(e.estimate)
+            rows.append(core.estimate_values())  # the estimates' values, without their records
     bar.close()
     if since or not t_hist:
         t_hist.append(n / fs)
-        for e in core.estimates():
-            hist.setdefault((e.bogie, e.module, e.name), []).append(e.estimate)
-    return np.array(t_hist), {k: np.array(v) for k, v in hist.items()}, n
+        rows.append(core.estimate_values())
+    table = np.array(rows)
+    hist = {k: np.ascontiguousarray(table[:, i]) for i, k in enumerate(core.estimate_keys())}
+    return np.array(t_hist), hist, n
 
 
 def settling_time(t, series, nominal: float, band: float = SETTLE_BAND) -> float | None:

@@ -8,8 +8,9 @@ call exactly this, so live and offline cannot disagree.
     core.load_state_dict(d)      # restore (same config hash, else ValueError)
     core.reset(bogie=None, module=None)   # restart estimators (after a replacement)
 
-Per block: channels -> (NaN hold) -> kinematics (q = C H^+ s) -> common motion chain (+ exact
-gravity correction) -> per bogie and module the paper's regression Y = X theta (columns from
+Per block: channels -> (NaN hold) -> common motion chain on the used channels -> kinematics
+(q = C H^+ s of each slot; the chain is LTI, so slot_k(q) = M slot_k(s)) (+ exact gravity
+correction) -> per bogie and module the paper's regression Y = X theta (columns from
 :mod:`locomon_edge.modules`) -> RLS (:mod:`locomon_edge.estimation.rls`) with tick weights 0
 for bridged/invalid ticks, for the chain's settling time after a (re)start and for
 ``gap_settle_s`` after an invalid tick.
@@ -47,21 +48,12 @@ from .plausibility import FramePlausibility
 from .records import ParameterEstimate
 from .ticks import TickBlock
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: the motion chain runs on the used channels (its states are per channel)
 _ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(ParameterEstimate))
-# estimates() builds ~80 records a call; a frozen dataclass's __init__ sets each field through
+# estimates() builds ~90 records a call; a frozen dataclass's __init__ sets each field through
 # object.__setattr__ (~1.7 us a record). A plain record (no __slots__, no __post_init__) is
 # equally made by filling its __dict__, as copy and pickle do (tested equal to the constructor's).
 _FAST_RECORDS = not hasattr(ParameterEstimate, "__slots__") and not hasattr(ParameterEstimate, "__post_init__")
-
-
-def _estimate(values: tuple) -> ParameterEstimate:
-    """ParameterEstimate(*values), values in field order."""
-    if not _FAST_RECORDS:
-        return ParameterEstimate(*values)
-    e = object.__new__(ParameterEstimate)
-    e.__dict__.update(zip(_ESTIMATE_FIELDS, values))
-    return e
 
 
 @dataclass
@@ -321,7 +313,6 @@ class MonitoringCore:
                     np.ascontiguousarray(np.asarray(cols, np.int64)[c.indices], np.int64),
                     np.ascontiguousarray(c.data, np.float64))
 
-        self._m_csr = csr(kin._M, kin._M.cols)
         self._a_csr = csr(kin._Q, kin._Q.cols)
         qslot = np.full(n_q, 2, np.int64)  # the one slot of the chain each quantity feeds
         for m in self.modules:
@@ -329,6 +320,11 @@ class MonitoringCore:
             qslot[m.known_cols] = m.known_slots
             qslot[m.q_out] = 2
         self._qslot = qslot
+        # M acts on the chain's slot qslot[row] of each used channel: column = slot * n_used + channel
+        self._used_ch = np.ascontiguousarray(kin.used, np.int64)
+        m_ptr, m_col, m_dat = csr(kin._M, np.arange(kin.used.size))
+        rows = np.repeat(np.arange(n_q), np.diff(m_ptr))
+        self._m_csr = (m_ptr, np.ascontiguousarray(qslot[rows] * kin.used.size + m_col, np.int64), m_dat)
         # N acts on the gravity chain's slot qslot[row] of each angle: column = slot * n_ang + angle
         g_ptr, g_col, g_dat = csr(kin._N, kin._N.cols)
         rows = np.repeat(np.arange(n_q), np.diff(g_ptr))
@@ -401,7 +397,7 @@ class MonitoringCore:
     def _grow(self, n_ticks: int) -> None:
         chain = self.front.chain
         size = ck.workspace_len(n_ticks, len(self.quantity_names), self._a_csr[0].shape[0] - 1, len(self._last),
-                                chain.sos.shape[0], self._gsos.shape[0], self._per_tick)
+                                chain.sos.shape[0], self._gsos.shape[0], self._per_tick, self._used_ch.size)
         self._work = np.zeros(size)
         self._cw = np.zeros(2 * n_ticks)
         self._work_ticks = n_ticks
@@ -430,7 +426,7 @@ class MonitoringCore:
         restart = bool(reset) or not self._ctr[ck.K_STARTED]
         chain, g = self.front.chain, self.front.gchain
         code = ck.core_block(
-            values, valid, restart, self._last, *self._m_csr, *self._a_csr, *self._g_csr, self._qslot,
+            values, valid, restart, self._last, self._used_ch, *self._m_csr, *self._a_csr, *self._g_csr,
             chain.sos, self._zi, chain.sos_state, chain.integ, chain.hp, chain.fo_state,
             self._gsos, self._gsos_state, self._gfo_state,
             self._ctr, self._since_bad_a, self._gap_run_a, self._need_bus, self._col_idx, self._tab,
@@ -585,17 +581,12 @@ class MonitoringCore:
             else:
                 used = m.rls.update(X, Y, wb)
             m.frozen = used == 0
-            if m.known_cols.size and used:
-                lam = m.rls.forgetting_factor
-                disc = 1.0
-                wx = X * wb[:, None]
-                if lam < 1.0:  # discount by used ticks after each tick (weight-0 ticks do not forget)
-                    after = np.cumsum((wb > 0)[::-1])[::-1] - (wb > 0)
-                    wx *= (lam ** after)[:, None]
-                    disc = lam ** used
+            if m.known_cols.size and used:  # discounted by used ticks after each (weight-0 ticks do not forget)
+                K = np.empty((n, m.known_cols.size))
                 for k in range(m.known_cols.size):
-                    xk = s[m.known_slots[k]][:, m.known_cols[k]]
-                    m.known_acc[k] = disc * m.known_acc[k] + xk @ wx
+                    K[:, k] = s[m.known_slots[k]][:, m.known_cols[k]]
+                ck.known_accumulate(K, np.ascontiguousarray(X), np.ascontiguousarray(wb, np.float64),
+                                    float(m.rls.forgetting_factor), int(used), m.known_acc)
         self.sample_index = int(sample_index[-1])
         self.n_ticks += n
 
@@ -686,35 +677,54 @@ class MonitoringCore:
         valid = np.ones((n, len(self.bogie_names)), bool) if valid is None else np.asarray(valid, bool)
         self._run(np.asarray(sample_index), signals, valid, reset)
 
-    def _solutions(self):
-        """Per module (theta SI, cov SI): the RLS solution, corrected for known terms
-        theta' = theta_rls' - c P' r' (r' = sum w x' x_known), exact for lambda = 1."""
-        raw = {}
-        for m in self.modules:
-            raw[m.key] = (np.array(m.rls.theta), m.rls.covariance(), np.array(m.rls.P))
-        out = {}
-        for m in self.modules:
-            th, cov, P = raw[m.key]
-            th = th.copy()
-            cov = cov.copy()
-            for k, kt in enumerate(m.spec.known):
-                if kt.value == "reference":
-                    c, var_c = float(m.known_ref[k]), 0.0
-                else:
-                    src_mod, src_par = kt.value.split(".")
-                    src = next(mm for mm in self.modules if mm.bogie == m.bogie and mm.spec.name == src_mod)
-                    j = src.spec.names.index(src_par)
-                    sth, scov, _ = raw[src.key]
-                    c = float(sth[j] * src.scale[j])
-                    var_c = float(scov[j, j] * src.scale[j] ** 2)
-                g = P @ m.known_acc[k]
-                th -= c * g
-                cov += var_c * np.outer(g, g)
-            out[m.key] = (th * m.scale, cov, P)
+    def _solutions(self, with_cov: bool = True):
+        """Per module (theta SI, cov, P) in module order: the RLS solution, corrected for known
+        terms theta' = theta_rls' - c P' r' (r' = sum w x' x_known), exact for lambda = 1.
+        ``with_cov=False`` (values only): cov and P are None (P is then read only for modules
+        with known terms); theta is the same array of the same bits either way."""
+        mods = self.modules
+        thetas = [m.rls.theta for m in mods]  # read-only views, valid until the next update
+        covs = [m.rls.covariance() for m in mods] if with_cov else None
+        out = []
+        for i, m in enumerate(mods):
+            th = thetas[i]
+            cov = covs[i] if with_cov else None
+            P = m.rls.P if (with_cov or m.spec.known) else None
+            if m.spec.known:
+                th = th.copy()
+                if with_cov:
+                    cov = cov.copy()
+                for k, (src, j, c_ref) in enumerate(self._known_sources(m)):
+                    if src is None:
+                        c, var_c = c_ref, 0.0
+                    else:
+                        c = float(thetas[src][j] * mods[src].scale[j])
+                        var_c = float(covs[src][j, j] * mods[src].scale[j] ** 2) if with_cov else 0.0
+                    g = P @ m.known_acc[k]
+                    th -= c * g
+                    if with_cov:
+                        cov += var_c * np.outer(g, g)
+            out.append((th * m.scale, cov, P))
         return out
 
+    def _known_sources(self, m: ModuleRuntime):
+        """Per known term of m: (source module index or None, parameter index, reference value)."""
+        src = getattr(m, "_known_src", None)
+        if src is None:
+            src = []
+            for k, kt in enumerate(m.spec.known):
+                if kt.value == "reference":
+                    src.append((None, -1, float(m.known_ref[k])))
+                else:
+                    src_mod, src_par = kt.value.split(".")
+                    i = next(i for i, mm in enumerate(self.modules) if mm.bogie == m.bogie and mm.spec.name == src_mod)
+                    src.append((i, self.modules[i].spec.names.index(src_par), 0.0))
+            m._known_src = src
+        return src
+
     def _estimate_layout(self, m: ModuleRuntime):
-        """Static per-module rows of :meth:`estimates` (built once): parameters, then combinations."""
+        """Static per-module rows of :meth:`estimates` (built once): parameters, then combinations,
+        as (combination weights, per-row record templates {field: value} of the static fields)."""
         lay = getattr(m, "_layout", None)
         if lay is not None:
             return lay
@@ -728,44 +738,80 @@ class MonitoringCore:
         rows += [(c.name, c.quantity, tuple(dict.fromkeys(e for j in c.members for e in m.elements[j])),
                   m.spec.parameters[c.members[0]].unit, bool(c.identifiable), float(c.weights @ m.reference),
                   f"{m.key}.{c.name}") for c in combos]
-        m._layout = (W, rows)
+        get = self.baseline.get
+        templates = [dict(zip(_ESTIMATE_FIELDS, (m.bogie, m.spec.name, name, quantity, els, None, None, get(key, ref),
+                                                 unit, ident, None, None, None)))
+                     for name, quantity, els, unit, ident, ref, key in rows]
+        m._layout = (W, tuple(W), templates, [r[4] for r in rows])
         return m._layout
+
+    def estimate_keys(self) -> list[tuple[str, str, str]]:
+        """(bogie, module, name) of every row of :meth:`estimates`, in its order (static)."""
+        keys = []
+        for m in self.modules:
+            keys.extend((t["bogie"], t["module"], t["name"]) for t in self._estimate_layout(m)[2])
+        return keys
+
+    def estimate_values(self) -> np.ndarray:
+        """The ``estimate`` of every row of :meth:`estimates` (same order, same values to the bit)
+        without the uncertainties and records: what a history of the estimates needs."""
+        parts = []
+        for m, (theta, _, _) in zip(self.modules, self._solutions(with_cov=False)):
+            parts.append(theta)
+            rows = self._estimate_layout(m)[1]
+            if rows:
+                parts.append(np.array([float(w @ theta) for w in rows]))
+        return np.concatenate(parts) if parts else np.zeros(0)
 
     def estimates(self) -> list[ParameterEstimate]:
         """Every parameter, then every identifiable combination, of every bogie and module.
 
         Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
         solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
-        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5 (the same expressions,
-        in the same order, as the one-estimate-at-a-time form this replaces)."""
-        out = []
+        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. The parameters' rows
+        elementwise over all modules at once, the combinations' quadratic forms in one kernel call
+        a module (:func:`~locomon_edge.core_kernel.combination_stats`)."""
         sols = self._solutions()
-        get = self.baseline.get
         si = self.sample_index
-        for m in self.modules:
-            theta, cov_n, P_n = sols[m.key]
-            W, rows = self._estimate_layout(m)
-            sc = m.scale
-            # S A S as (s_i A_ij) s_j: the same products (and bits) as the diagonal matmuls; scale
-            # and p0 are > 0, so the prior's diagonal d0 is too
-            d0 = (sc * m.rls.p0) * sc
-            vals = theta.tolist()
-            stds = np.sqrt(np.maximum((cov_n.diagonal() * sc) * sc, 0.0)).tolist()
-            ress = np.sqrt(np.maximum((P_n.diagonal() * sc) * sc, 0.0) / d0).tolist()
-            if W.shape[0]:
-                cov = (cov_n * sc[:, None]) * sc[None, :]
-                P = (P_n * sc[:, None]) * sc[None, :]
-                for w in W:
-                    vals.append(float(w @ theta))
-                    stds.append(float(np.sqrt(max(w @ cov @ w, 0.0))))
-                    num, den = float(w @ P @ w), float((w * d0) @ w)
-                    ress.append(float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0)
+        mods = self.modules
+        # the parameters' rows of every module at once (elementwise, so the same bits as per module)
+        sc = np.concatenate([m.scale for m in mods])
+        d0 = (sc * np.concatenate([m.rls.p0 for m in mods])) * sc
+        vals_all = np.concatenate([th for th, _, _ in sols])
+        stds_all = np.sqrt(np.maximum((np.concatenate([cov.diagonal() for _, cov, _ in sols]) * sc) * sc, 0.0)).tolist()
+        ress_all = np.sqrt(np.maximum((np.concatenate([P.diagonal() for _, _, P in sols]) * sc) * sc, 0.0) / d0).tolist()
+        vl = vals_all.tolist()
+        out = []
+        new = object.__new__
+        a = 0
+        for m, (theta, cov_n, P_n) in zip(mods, sols):
+            W, wrows, templates, idents = self._estimate_layout(m)
+            n = theta.shape[0]
+            vals, stds, ress = vl[a:a + n], stds_all[a:a + n], ress_all[a:a + n]
+            if wrows:
+                vals.extend([float(w @ theta) for w in wrows])  # as estimate_values
+                sd = np.empty(len(wrows))
+                rs = np.empty(len(wrows))
+                ck.combination_stats(W, np.ascontiguousarray(cov_n), np.ascontiguousarray(P_n), m.scale, d0[a:a + n], sd, rs)
+                stds.extend(sd.tolist())
+                ress.extend(rs.tolist())
+            a += n
             used = m.rls.n_updates >= self.min_used_ticks
             frozen = bool(m.frozen)
-            bogie, module = m.bogie, m.spec.name
-            for (name, quantity, els, unit, ident, ref, key), v, sd, r in zip(rows, vals, stds, ress):
-                out.append(_estimate((bogie, module, name, quantity, els, v, sd, get(key, ref), unit, ident,
-                                      bool(used and ident and r < 0.5), si, frozen)))
+            for tmpl, ident, v, sd, r in zip(templates, idents, vals, stds, ress):
+                if _FAST_RECORDS:
+                    e = new(ParameterEstimate)
+                    d = e.__dict__
+                    d.update(tmpl)
+                    d["estimate"] = v
+                    d["std"] = sd
+                    d["settled"] = bool(used and ident and r < 0.5)
+                    d["sample_index"] = si
+                    d["frozen"] = frozen
+                else:
+                    e = ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": bool(used and ident and r < 0.5),
+                                             "sample_index": si, "frozen": frozen})
+                out.append(e)
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:
@@ -815,7 +861,8 @@ class MonitoringCore:
         if str(meta["config_hash"]) != self.config.config_hash:
             raise ValueError(f"checkpoint was made with config {meta['config_hash']}, this core runs {self.config.config_hash}")
         if str(meta["source"]) != self.source or int(meta["version"]) != STATE_VERSION:
-            raise ValueError("checkpoint was made by a different core (source or state version)")
+            raise ValueError(f"checkpoint was made by a different core (source {str(meta['source'])!r}, state version "
+                             f"{int(meta['version'])}; this core: {self.source!r}, version {STATE_VERSION})")
         self.front.load_state_dict(_restore(d["front"]))
         for m in self.modules:
             m.rls.load_state_dict(_restore(d["rls"][m.key]))

@@ -5,20 +5,22 @@
 :mod:`locomon_edge.core` does with one kernel call per stage:
 
     hold:        f_c = s_c if finite, else the last held value (0 before any)        (NaN hold)
-    kinematics:  q = M f,  alpha = Q f                                                (kinematics.py)
-    chain:       slot_k(q) = T^(2-k) Hc^2 F [q],  slot_k^(T^2 F)(alpha)               (dsp.py)
-    gravity:     x_i = slot_k(i)(q)_i - (N slot_k(i)(alpha))_i  for the one slot k(i) quantity i needs
+    chain:       slot_k(f_c) = T^(2-k) Hc^2 F [f_c] of every used channel c          (dsp.py)
+    kinematics:  x_i = M_i slot_k(i)(f)  for the one slot k(i) quantity i needs      (kinematics.py)
+    gravity:     x_i -= (N slot_k(i)^(T^2 F)(alpha))_i,  alpha = Q f
     gating:      w = valid buses & no lost channel read & settled & gap settled       (core._weights)
     regressors:  X[t, j] = theta_ref_j x_q(j),  Y = inertia x_out                      (core._run)
                  (a module with bearing compliance: A^2 / D1 of its slots, core._compliant_xy)
     RLS:         rls_update_slice per module; known-term sums r += sum w lam^after x_known x
 
-Each stage keeps the arithmetic (operation order) of its reference kernel, so the fused path
-equals the staged one to rounding (tested: tests/locomon_edge/test_core_kernel.py). The
-staged path (``MonitoringCore(..., fused=False)``) is this kernel's twin; each stage's own
-kernel has its plain-Python twin in its module. Filter states keep the layout of
-:class:`~locomon_edge.dsp.MotionChain` (checkpoints unchanged); inside the block they are
-transposed to (section, k, channel) so that the chain vectorises across channels.
+The chain is linear and time-invariant, so it runs on the channels and the kinematics after it
+(:class:`~locomon_edge.kinematics.MotionFrontEnd`: fewer channels than quantities). Each stage
+keeps the arithmetic (operation order) of its reference kernel, so the fused path equals the
+staged one to rounding (tested: tests/locomon_edge/test_core_kernel.py). The staged path
+(``MonitoringCore(..., fused=False)``) is this kernel's twin; each stage's own kernel has its
+plain-Python twin in its module. Filter states keep the layout of
+:class:`~locomon_edge.dsp.MotionChain`; inside the block they are transposed to (section, k,
+channel) so that the chain (:func:`~locomon_edge.dsp.chain_tick`) vectorises across channels.
 
 Why one call: a jitted call costs about 0.1-0.3 us per array argument and the staged path made
 about 25 calls and 50 numpy operations per block, ~300 us of fixed cost per block in the
@@ -32,6 +34,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .dsp import chain_tick, states_from_local, states_to_local
 from .estimation.rls import rls_update_slice
 
 # ctr layout (int64)
@@ -44,85 +47,29 @@ T_N = 9
 CHUNK_TICKS = 32  # ticks per pass of the products (their rows stay in L1)
 
 
-def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_gsec: int, per_tick: int) -> int:
+def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_gsec: int, per_tick: int,
+                  n_used: int) -> int:
     """Floats of the kernel's workspace for a block of ``n_ticks`` (``per_tick`` = sum over
-    modules of n_params + n_known + 2)."""
-    fixed = 2 * n_sec * n_q + 10 * n_q + 2 * n_gsec * n_ang + 10 * n_ang + 4 * n_q + 4 * n_ang + n_ch + 8
-    chunk = CHUNK_TICKS * (n_ch + 2 * n_q + 4 * n_ang + 1)
+    modules of n_params + n_known + 2; ``n_used`` channels through the chain)."""
+    fixed = 2 * n_sec * n_used + 10 * n_used + 2 * n_gsec * n_ang + 10 * n_ang + 4 * n_used + 4 * n_ang + n_ch
+    chunk = CHUNK_TICKS * (3 * n_used + n_q + 3 * n_ang + 1)
     return fixed + chunk + n_ticks * (per_tick + n_ch)
 
 
 @njit(cache=True)
-def _chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2):
-    """One tick of :func:`~locomon_edge.dsp.motion_chain_block` over all channels; x (n_ch,)
-    is overwritten with the band-passed u. zs (n_sec, 2, n_ch), fo (5, 2, n_ch) states."""
-    gi0 = integ[0]
-    gi1 = integ[1]
-    ai = integ[2]
-    gh0 = hp[0]
-    gh1 = hp[1]
-    ah = hp[2]
-    for s in range(sos.shape[0]):
-        b0 = sos[s, 0]
-        b1 = sos[s, 1]
-        b2 = sos[s, 2]
-        a1 = sos[s, 4]
-        a2 = sos[s, 5]
-        z0 = zs[s, 0]
-        z1 = zs[s, 1]
-        for c in range(n_ch):
-            v = x[c]
-            out = b0 * v + z0[c]
-            z0[c] = b1 * v - a1 * out + z1[c]
-            z1[c] = b2 * v - a2 * out
-            x[c] = out
-    f0x = fo[0, 0]
-    f0y = fo[0, 1]
-    f1x = fo[1, 0]
-    f1y = fo[1, 1]
-    f2x = fo[2, 0]
-    f2y = fo[2, 1]
-    f3x = fo[3, 0]
-    f3y = fo[3, 1]
-    f4x = fo[4, 0]
-    f4y = fo[4, 1]
-    for c in range(n_ch):
-        u = x[c]
-        v1 = gi0 * u + gi1 * f0x[c] + ai * f0y[c]  # Tl(u)
-        f0x[c] = u
-        f0y[c] = v1
-        d = gi0 * v1 + gi1 * f1x[c] + ai * f1y[c]  # Tl(Tl u)
-        f1x[c] = v1
-        f1y[c] = d
-        vel = gh0 * v1 + gh1 * f2x[c] + ah * f2y[c]  # Hc(Tl u)
-        f2x[c] = v1
-        f2y[c] = vel
-        w = gh0 * u + gh1 * f3x[c] + ah * f3y[c]  # Hc(u)
-        f3x[c] = u
-        f3y[c] = w
-        acc = gh0 * w + gh1 * f4x[c] + ah * f4y[c]  # Hc(Hc u)
-        f4x[c] = w
-        f4y[c] = acc
-        o0[c] = d
-        o1[c] = vel
-        o2[c] = acc
+def _carve1(work, o, a):
+    """work[o:o + a] and the offset after it (the kernel's workspace, carved in order)."""
+    return work[o:o + a], o + a
 
 
 @njit(cache=True)
-def _to_local(state, local):
-    """(a, n_ch, 2) -> (a, 2, n_ch)."""
-    for a in range(state.shape[0]):
-        for c in range(state.shape[1]):
-            local[a, 0, c] = state[a, c, 0]
-            local[a, 1, c] = state[a, c, 1]
+def _carve2(work, o, a, b):
+    return work[o:o + a * b].reshape((a, b)), o + a * b
 
 
 @njit(cache=True)
-def _from_local(local, state):
-    for a in range(state.shape[0]):
-        for c in range(state.shape[1]):
-            state[a, c, 0] = local[a, 0, c]
-            state[a, c, 1] = local[a, 1, c]
+def _carve3(work, o, a, b, c):
+    return work[o:o + a * b * c].reshape((a, b, c)), o + a * b * c
 
 
 @njit(cache=True)
@@ -157,8 +104,51 @@ def _csr_ticks(ptr, col, dat, xT, outT, acc, subtract, n):
 
 
 @njit(cache=True)
-def core_block(values, valid, reset, hold,
-               m_ptr, m_col, m_dat, a_ptr, a_col, a_dat, g_ptr, g_col, g_dat, qslot,
+def known_accumulate(K, X, W, lam, k_used, acc):
+    """Known-term sums of one module over a block, in place (the staged path calls it too):
+
+        r_j = lam^k_used r_j + sum_t K[t, j] (X[t] (W_t lam^(used ticks after t)))
+
+    K (n, n_k) the known terms' regressors, X (n, n_p) the module's regressors, W (n,) weights
+    (0: not used), k_used the ticks the RLS used, acc (n_k, n_p) the sums r. The sum runs from
+    the last tick back (so lam's power counts up) into acc itself."""
+    n, n_k = K.shape
+    n_p = X.shape[1]
+    disc = lam ** k_used if lam < 1.0 else 1.0
+    for j in range(n_k):
+        for p in range(n_p):
+            acc[j, p] *= disc
+    after = 0
+    for t in range(n - 1, -1, -1):
+        wt = W[t]
+        if wt == 0.0:
+            continue
+        fac = wt * (lam ** after) if lam < 1.0 else wt
+        after += 1
+        for j in range(n_k):
+            xk = K[t, j]
+            for p in range(n_p):
+                acc[j, p] += xk * (X[t, p] * fac)
+
+
+def known_accumulate_py(K, X, W, lam, k_used, acc):
+    """Plain-Python twin of :func:`known_accumulate`."""
+    acc *= lam ** k_used if lam < 1.0 else 1.0
+    after = 0
+    for t in range(K.shape[0] - 1, -1, -1):
+        wt = float(W[t])
+        if wt == 0.0:
+            continue
+        fac = wt * (lam ** after) if lam < 1.0 else wt
+        after += 1
+        for j in range(K.shape[1]):
+            for p in range(X.shape[1]):
+                acc[j, p] += float(K[t, j]) * (float(X[t, p]) * fac)
+
+
+@njit(cache=True)
+def core_block(values, valid, reset, hold, used_ch,
+               m_ptr, m_col, m_dat, a_ptr, a_col, a_dat, g_ptr, g_col, g_dat,
                sos, zi, sos_state, integ, hp, fo_state, gsos, gsos_state, gfo_state,
                ctr, since_bad, gap_run, need_bus, col_idx, tab, par_q, par_scale, kn_q, inertia, lam,
                known_acc, rls_flat, cw, work, used,
@@ -166,71 +156,52 @@ def core_block(values, valid, reset, hold,
     """One block through the whole channel pipeline, all state in place (see module docstring).
 
     values (n, n_ch) SI with NaN = lost; valid (n, n_bus) bool; reset: restart the filters in
-    the steady state of the first held row; hold (n_ch,) last held values. M/Q/N as CSR
-    (ptr, col, dat) with cols in the input's index; qslot (n_q,) the slot each quantity feeds.
-    sos/zi/sos_state/integ/hp/fo_state: the main chain (MotionChain arrays), gsos/gsos_state/
-    gfo_state the gravity chain (0 sections: no gravity correction). ctr (K_N,) int64 counters
-    and settings; since_bad, gap_run (n_mod,) int64; need_bus (n_mod, n_bus) bool; col_idx the
-    channels each module reads (tab[m, T_COL_OFF:T_COL_END]); tab (n_mod, T_N) module table;
-    par_q/par_scale the modules' regressor quantities and scales, kn_q their known terms;
-    inertia, lam (n_mod,); known_acc flat (sum n_k n_p); rls_flat packed RLS states at
-    tab[m, T_RLS_OFF]; cw (>= 2 n) and work (:func:`workspace_len`) scratch. used (n_mod,)
-    receives the ticks each RLS used. Bearing compliance (core._compliant_xy): comp_mod (n_mod,) the
-    module's offset into comp_q/comp_slot/comp_c (-1: none), entries n_p column rows (second
-    derivatives; slot of the column, cx) then the motor's vertical acceleration (cy); comp_hoff
-    (n_mod,) offset of its (2, 2 n_p + 2) history in comp_hist; comp_k = (fs/2, fs^2). Returns 0 (or
-    the first negative RLS code)."""
+    the steady state of the first held row; hold (n_ch,) last held values; used_ch (n_used,)
+    the channels through the chain. M as CSR (ptr, col, dat) over the chain's stacked slots
+    (col = k(row) n_used + used channel number: each quantity's one slot folded in), Q over
+    the channels, N over the gravity chain's stacked slots (col = k(row) n_ang + angle).
+    sos/zi/sos_state/integ/hp/fo_state: the main chain (MotionChain arrays, one channel per used
+    channel), gsos/gsos_state/gfo_state the gravity chain (0 sections: no gravity correction).
+    ctr (K_N,) int64 counters and settings; since_bad, gap_run (n_mod,) int64; need_bus (n_mod,
+    n_bus) bool; col_idx the channels each module reads (tab[m, T_COL_OFF:T_COL_END]); tab
+    (n_mod, T_N) module table; par_q/par_scale the modules' regressor quantities and scales,
+    kn_q their known terms; inertia, lam (n_mod,); known_acc flat (sum n_k n_p); rls_flat packed
+    RLS states at tab[m, T_RLS_OFF]; cw (>= 2 n) and work (:func:`workspace_len`) scratch. used
+    (n_mod,) receives the ticks each RLS used. Bearing compliance (core._compliant_xy): comp_mod
+    (n_mod,) the module's offset into comp_q/comp_slot/comp_c (-1: none), entries n_p column rows
+    (second derivatives; slot of the column, cx) then the motor's vertical acceleration (cy);
+    comp_hoff (n_mod,) offset of its (2, 2 n_p + 2) history in comp_hist; comp_k = (fs/2, fs^2).
+    Returns 0 (or the first negative RLS code)."""
     n, n_ch = values.shape
     n_bus = valid.shape[1]
-    n_q = qslot.shape[0]
+    n_u = used_ch.shape[0]
+    n_q = m_ptr.shape[0] - 1
     n_ang = a_ptr.shape[0] - 1
     n_sec = sos.shape[0]
     n_gsec = gsos.shape[0]
     gravity = n_gsec > 0 and n_ang > 0
     n_mod = tab.shape[0]
+    CH = CHUNK_TICKS
     # -- carve the workspace
     o = 0
-    zs = work[o:o + n_sec * 2 * n_q].reshape((n_sec, 2, n_q))
-    o += n_sec * 2 * n_q
-    fo = work[o:o + 10 * n_q].reshape((5, 2, n_q))
-    o += 10 * n_q
-    gzs = work[o:o + n_gsec * 2 * n_ang].reshape((n_gsec, 2, n_ang))
-    o += n_gsec * 2 * n_ang
-    gfo = work[o:o + 10 * n_ang].reshape((5, 2, n_ang))
-    o += 10 * n_ang
-    xq = work[o:o + n_q]
-    o += n_q
-    s0 = work[o:o + n_q]
-    o += n_q
-    s1 = work[o:o + n_q]
-    o += n_q
-    s2 = work[o:o + n_q]
-    o += n_q
-    xa = work[o:o + n_ang]
-    o += n_ang
-    g0 = work[o:o + n_ang]
-    o += n_ang
-    g1 = work[o:o + n_ang]
-    o += n_ang
-    g2 = work[o:o + n_ang]
-    o += n_ang
-    f = work[o:o + n_ch]
-    o += n_ch
-    CH = CHUNK_TICKS
-    fT = work[o:o + n_ch * CH].reshape((n_ch, CH))  # held channels of a chunk, transposed
-    o += n_ch * CH
-    qT = work[o:o + n_q * CH].reshape((n_q, CH))  # q = M f
-    o += n_q * CH
-    xT = work[o:o + n_q * CH].reshape((n_q, CH))  # the slot each quantity needs, gravity corrected
-    o += n_q * CH
-    aT = work[o:o + n_ang * CH].reshape((n_ang, CH))
-    o += n_ang * CH
-    gT = work[o:o + 3 * n_ang * CH].reshape((3 * n_ang, CH))  # gravity chain slots k * n_ang + a
-    o += 3 * n_ang * CH
-    acc = work[o:o + CH]
-    o += CH
-    bad = work[o:o + n * n_ch].reshape((n, n_ch))  # 1.0 where a value was lost
-    o += n * n_ch
+    zs, o = _carve3(work, o, n_sec, 2, n_u)  # chain states, tick-local layout
+    fo, o = _carve3(work, o, 5, 2, n_u)
+    gzs, o = _carve3(work, o, n_gsec, 2, n_ang)
+    gfo, o = _carve3(work, o, 5, 2, n_ang)
+    xc, o = _carve1(work, o, n_u)  # a tick's used channels
+    s0, o = _carve1(work, o, n_u)
+    s1, o = _carve1(work, o, n_u)
+    s2, o = _carve1(work, o, n_u)
+    xa, o = _carve1(work, o, n_ang)
+    g0, o = _carve1(work, o, n_ang)
+    g1, o = _carve1(work, o, n_ang)
+    g2, o = _carve1(work, o, n_ang)
+    f, o = _carve1(work, o, n_ch)  # a tick's held channels
+    cT, o = _carve2(work, o, 3 * n_u, CH)  # the chain's slots of a chunk, transposed: k * n_u + c
+    xT, o = _carve2(work, o, n_q, CH)  # the slot each quantity needs, gravity corrected
+    gT, o = _carve2(work, o, 3 * n_ang, CH)  # gravity chain slots k * n_ang + a
+    acc, o = _carve1(work, o, CH)
+    bad, o = _carve2(work, o, n, n_ch)  # 1.0 where a value was lost
     base = o
     # -- restart: the band-pass in the steady state of the first held row (the reference _fill)
     if reset or ctr[K_STARTED] == 0:
@@ -239,29 +210,29 @@ def core_block(values, valid, reset, hold,
             if not math.isfinite(v):
                 v = hold[c]
             f[c] = v if math.isfinite(v) else 0.0
-        for r in range(n_q):
-            x0 = _csr_row(m_ptr, m_col, m_dat, r, f)
+        for u in range(n_u):
+            x0 = f[used_ch[u]]
             for s in range(n_sec):
-                sos_state[s, r, 0] = zi[s, 0] * x0
-                sos_state[s, r, 1] = zi[s, 1] * x0
+                sos_state[s, u, 0] = zi[s, 0] * x0
+                sos_state[s, u, 1] = zi[s, 1] * x0
         fo_state[...] = 0.0
         comp_hist[...] = 0.0
         gsos_state[...] = 0.0
         gfo_state[...] = 0.0
         ctr[K_SINCE_RESET] = 0
         ctr[K_STARTED] = 1
-    _to_local(sos_state, zs)
-    _to_local(fo_state, fo)
+    states_to_local(sos_state, zs)
+    states_to_local(fo_state, fo)
     if gravity:
-        _to_local(gsos_state, gzs)
-        _to_local(gfo_state, gfo)
+        states_to_local(gsos_state, gzs)
+        states_to_local(gfo_state, gfo)
     nbad_block = 0
     o_mod = base
     for t0 in range(0, n, CH):
         m_t = min(CH, n - t0)
-        # -- NaN hold
         for i in range(m_t):
             t = t0 + i
+            # -- NaN hold
             for c in range(n_ch):
                 v = values[t, c]
                 if math.isfinite(v):
@@ -272,28 +243,26 @@ def core_block(values, valid, reset, hold,
                     v = hold[c]
                     if not math.isfinite(v):
                         v = 0.0
-                fT[c, i] = v
+                f[c] = v
                 hold[c] = v
-        # -- kinematics q = M f, alpha = Q f (the chunk's ticks at once)
-        _csr_ticks(m_ptr, m_col, m_dat, fT, qT, acc, False, m_t)
-        if gravity:
-            _csr_ticks(a_ptr, a_col, a_dat, fT, aT, acc, False, m_t)
-        # -- chains, tick by tick, vectorised across channels
-        for i in range(m_t):
-            for r in range(n_q):
-                xq[r] = qT[r, i]
-            _chain_tick(n_q, xq, sos, zs, integ, hp, fo, s0, s1, s2)
-            for r in range(n_q):
-                k = qslot[r]
-                xT[r, i] = s0[r] if k == 0 else (s1[r] if k == 1 else s2[r])
-            if gravity:
+            # -- the chain on the used channels, vectorised across channels
+            for u in range(n_u):
+                xc[u] = f[used_ch[u]]
+            chain_tick(n_u, xc, sos, zs, integ, hp, fo, s0, s1, s2)
+            for u in range(n_u):
+                cT[u, i] = s0[u]
+                cT[n_u + u, i] = s1[u]
+                cT[2 * n_u + u, i] = s2[u]
+            if gravity:  # alpha = Q f through the gravity chain
                 for a in range(n_ang):
-                    xa[a] = aT[a, i]
-                _chain_tick(n_ang, xa, gsos, gzs, integ, hp, gfo, g0, g1, g2)
+                    xa[a] = _csr_row(a_ptr, a_col, a_dat, a, f)
+                chain_tick(n_ang, xa, gsos, gzs, integ, hp, gfo, g0, g1, g2)
                 for a in range(n_ang):
                     gT[a, i] = g0[a]
                     gT[n_ang + a, i] = g1[a]
                     gT[2 * n_ang + a, i] = g2[a]
+        # -- kinematics x = M slot(f) (the chunk's ticks at once; the slot folded into m_col)
+        _csr_ticks(m_ptr, m_col, m_dat, cT, xT, acc, False, m_t)
         if gravity:
             # x_r -= N_r . slot_k(r)(alpha): the slot offset k * n_ang is folded into g_col
             _csr_ticks(g_ptr, g_col, g_dat, gT, xT, acc, True, m_t)
@@ -302,12 +271,10 @@ def core_block(values, valid, reset, hold,
         for m in range(n_mod):
             n_p = tab[m, T_NP]
             n_k = tab[m, T_NK]
-            X = work[o:o + n * n_p].reshape((n, n_p))
-            o += n * n_p
-            Y = work[o:o + n]
-            o += 2 * n  # Y, W
-            K = work[o:o + n * n_k].reshape((n, n_k))
-            o += n * n_k
+            X, o = _carve2(work, o, n, n_p)  # the module's block rows: X, Y, W, K (as below)
+            Y, o = _carve1(work, o, n)
+            o += n  # W: filled by the gating below
+            K, o = _carve2(work, o, n, n_k)
             p0 = tab[m, T_PAR_OFF]
             k0 = tab[m, T_KN_OFF]
             im = inertia[m]
@@ -359,11 +326,11 @@ def core_block(values, valid, reset, hold,
                     h0[nr - 1] = z0
                     for j in range(n_k):
                         K[t, j] = xT[kn_q[k0 + j], i]
-    _from_local(zs, sos_state)
-    _from_local(fo, fo_state)
+    states_from_local(zs, sos_state)
+    states_from_local(fo, fo_state)
     if gravity:
-        _from_local(gzs, gsos_state)
-        _from_local(gfo, gfo_state)
+        states_from_local(gzs, gsos_state)
+        states_from_local(gfo, gfo_state)
     # -- gating per module
     block_clean = nbad_block == 0
     if block_clean:
@@ -380,14 +347,10 @@ def core_block(values, valid, reset, hold,
     for m in range(n_mod):
         n_p = tab[m, T_NP]
         n_k = tab[m, T_NK]
-        X = work[o:o + n * n_p].reshape((n, n_p))
-        o += n * n_p
-        Y = work[o:o + n]
-        o += n
-        W = work[o:o + n]
-        o += n
-        K = work[o:o + n * n_k].reshape((n, n_k))
-        o += n * n_k
+        X, o = _carve2(work, o, n, n_p)
+        Y, o = _carve1(work, o, n)
+        W, o = _carve1(work, o, n)
+        K, o = _carve2(work, o, n, n_k)
         s_ = since_bad[m]
         gap = gap_run[m]
         c0 = tab[m, T_COL_OFF]
@@ -425,23 +388,57 @@ def core_block(values, valid, reset, hold,
             continue
         used[m] = k_used
         if n_k > 0 and k_used > 0:
-            # r_k = disc r_k + sum_t x_known[t] w_t lam^(used ticks after t) X[t]  (core._run)
-            lm = lam[m]
-            disc = lm ** k_used if lm < 1.0 else 1.0
             a0 = tab[m, T_ACC_OFF]
-            for j in range(n_k):
-                for p in range(n_p):
-                    known_acc[a0 + j * n_p + p] *= disc
-            after = 0
-            for t in range(n - 1, -1, -1):
-                wt = W[t]
-                if wt == 0.0:
-                    continue
-                fac = wt * (lm ** after) if lm < 1.0 else wt
-                after += 1
-                for j in range(n_k):
-                    xk = K[t, j]
-                    for p in range(n_p):
-                        known_acc[a0 + j * n_p + p] += xk * (X[t, p] * fac)
+            known_accumulate(K, X, W, lam[m], k_used, known_acc[a0:a0 + n_k * n_p].reshape((n_k, n_p)))
     ctr[K_SINCE_RESET] = since_reset + n
     return code
+
+
+@njit(cache=True)
+def combination_stats(W, cov_n, P_n, scale, d0, std_out, res_out):
+    """Uncertainty and resolution of combinations w (rows of W) of one module's parameters
+    (:meth:`~locomon_edge.core.MonitoringCore.estimates`): with cov = S cov_n S, P = S P_n S
+    (S = diag(scale), each element (a_ij s_i) s_j) and the prior's diagonal d0,
+
+        std = sqrt(max(w^T cov w, 0)),   res = sqrt(max(w^T P w, 0) / (w^T diag(d0) w))  (1 if den <= 0)
+
+    sums taken in index order (i outer, j inner) from 0.0."""
+    n = W.shape[1]
+    for r in range(W.shape[0]):
+        qc = 0.0
+        qp = 0.0
+        den = 0.0
+        for i in range(n):
+            wi = W[r, i]
+            si = scale[i]
+            ac = 0.0
+            ap = 0.0
+            for j in range(n):
+                sj = scale[j]
+                ac += ((cov_n[i, j] * si) * sj) * W[r, j]
+                ap += ((P_n[i, j] * si) * sj) * W[r, j]
+            qc += wi * ac
+            qp += wi * ap
+            den += (wi * d0[i]) * wi
+        std_out[r] = math.sqrt(max(qc, 0.0))
+        res_out[r] = math.sqrt(max(qp, 0.0) / den) if den > 0 else 1.0
+
+
+def combination_stats_py(W, cov_n, P_n, scale, d0, std_out, res_out):
+    """Plain-Python twin of :func:`combination_stats`."""
+    n = W.shape[1]
+    for r in range(W.shape[0]):
+        qc = qp = den = 0.0
+        for i in range(n):
+            wi = float(W[r, i])
+            si = float(scale[i])
+            ac = ap = 0.0
+            for j in range(n):
+                sj = float(scale[j])
+                ac += ((float(cov_n[i, j]) * si) * sj) * float(W[r, j])
+                ap += ((float(P_n[i, j]) * si) * sj) * float(W[r, j])
+            qc += wi * ac
+            qp += wi * ap
+            den += (wi * float(d0[i])) * wi
+        std_out[r] = math.sqrt(max(qc, 0.0))
+        res_out[r] = math.sqrt(max(qp, 0.0) / den) if den > 0 else 1.0

@@ -65,6 +65,7 @@ __all__ = [
     "sos_filter_block_py",
     "first_order_block",
     "first_order_block_py",
+    "chain_tick",
     "motion_chain_block",
     "motion_chain_block_py",
     "SosFilter",
@@ -152,53 +153,110 @@ def first_order_block_py(coef, state, x, y):
 
 
 @njit(cache=True)
-def motion_chain_block(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2):
-    """Fused motion chain over a block (see module docstring), in place.
-
-    sos_state (n_sections, n_ch, 2); integ = (dt/2, dt/2, a) leaky trapezoid; hp = (1, -1, a);
-    fo_state (5, n_ch, 2) = states of [Tl(u), Tl(Tl u), Hc(Tl u), Hc(u), Hc(Hc u)] as
-    (x[n-1], y[n-1]). Outputs: out0 = Tl Tl u, out1 = Hc Tl u, out2 = Hc Hc u.
-    """
-    n_ticks, n_ch = x.shape
-    n_sec = sos.shape[0]
+def chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2):
+    """One tick of the motion chain over channels 0..n_ch-1 (the body of
+    :func:`motion_chain_block`, shared with the core's fused kernel): x (n_ch,) in, overwritten
+    with the band-passed u; o0/o1/o2 (n_ch,) receive Tl Tl u, Hc Tl u, Hc Hc u. States in the
+    tick-local layout zs (n_sections, 2, n_ch) and fo (5, 2, n_ch) (:func:`states_to_local`), so
+    that every loop runs along contiguous channels."""
     gi0 = integ[0]
     gi1 = integ[1]
     ai = integ[2]
     gh0 = hp[0]
     gh1 = hp[1]
     ah = hp[2]
+    for s in range(sos.shape[0]):
+        b0 = sos[s, 0]
+        b1 = sos[s, 1]
+        b2 = sos[s, 2]
+        a1 = sos[s, 4]
+        a2 = sos[s, 5]
+        z0 = zs[s, 0]
+        z1 = zs[s, 1]
+        for c in range(n_ch):
+            v = x[c]
+            out = b0 * v + z0[c]
+            z0[c] = b1 * v - a1 * out + z1[c]
+            z1[c] = b2 * v - a2 * out
+            x[c] = out
+    f0x = fo[0, 0]
+    f0y = fo[0, 1]
+    f1x = fo[1, 0]
+    f1y = fo[1, 1]
+    f2x = fo[2, 0]
+    f2y = fo[2, 1]
+    f3x = fo[3, 0]
+    f3y = fo[3, 1]
+    f4x = fo[4, 0]
+    f4y = fo[4, 1]
+    for c in range(n_ch):
+        u = x[c]
+        v1 = gi0 * u + gi1 * f0x[c] + ai * f0y[c]  # Tl(u)
+        f0x[c] = u
+        f0y[c] = v1
+        d = gi0 * v1 + gi1 * f1x[c] + ai * f1y[c]  # Tl(Tl u)
+        f1x[c] = v1
+        f1y[c] = d
+        vel = gh0 * v1 + gh1 * f2x[c] + ah * f2y[c]  # Hc(Tl u)
+        f2x[c] = v1
+        f2y[c] = vel
+        w = gh0 * u + gh1 * f3x[c] + ah * f3y[c]  # Hc(u)
+        f3x[c] = u
+        f3y[c] = w
+        acc = gh0 * w + gh1 * f4x[c] + ah * f4y[c]  # Hc(Hc u)
+        f4x[c] = w
+        f4y[c] = acc
+        o0[c] = d
+        o1[c] = vel
+        o2[c] = acc
+
+
+@njit(cache=True)
+def states_to_local(state, local):
+    """(a, n_ch, 2) (the classes' state layout) -> (a, 2, n_ch) (:func:`chain_tick`'s)."""
+    for a in range(state.shape[0]):
+        for c in range(state.shape[1]):
+            local[a, 0, c] = state[a, c, 0]
+            local[a, 1, c] = state[a, c, 1]
+
+
+@njit(cache=True)
+def states_from_local(local, state):
+    """Inverse of :func:`states_to_local`."""
+    for a in range(state.shape[0]):
+        for c in range(state.shape[1]):
+            state[a, c, 0] = local[a, 0, c]
+            state[a, c, 1] = local[a, 1, c]
+
+
+@njit(cache=True)
+def motion_chain_block(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2):
+    """Fused motion chain over a block (see module docstring), in place: :func:`chain_tick`
+    tick by tick.
+
+    sos_state (n_sections, n_ch, 2); integ = (dt/2, dt/2, a) leaky trapezoid; hp = (1, -1, a);
+    fo_state (5, n_ch, 2) = states of [Tl(u), Tl(Tl u), Hc(Tl u), Hc(u), Hc(Hc u)] as
+    (x[n-1], y[n-1]). Outputs: out0 = Tl Tl u, out1 = Hc Tl u, out2 = Hc Hc u.
+    """
+    n_ticks, n_ch = x.shape
+    zs = np.empty((sos.shape[0], 2, n_ch))
+    fo = np.empty((5, 2, n_ch))
+    u = np.empty(n_ch)
+    o0 = np.empty(n_ch)
+    o1 = np.empty(n_ch)
+    o2 = np.empty(n_ch)
+    states_to_local(sos_state, zs)
+    states_to_local(fo_state, fo)
     for t in range(n_ticks):
         for c in range(n_ch):
-            v = x[t, c]
-            for s in range(n_sec):
-                out = sos[s, 0] * v + sos_state[s, c, 0]
-                sos_state[s, c, 0] = sos[s, 1] * v - sos[s, 4] * out + sos_state[s, c, 1]
-                sos_state[s, c, 1] = sos[s, 2] * v - sos[s, 5] * out
-                v = out
-            u = v
-            # v1 = Tl(u)
-            v1 = gi0 * u + gi1 * fo_state[0, c, 0] + ai * fo_state[0, c, 1]
-            fo_state[0, c, 0] = u
-            fo_state[0, c, 1] = v1
-            # d = Tl(v1)
-            d = gi0 * v1 + gi1 * fo_state[1, c, 0] + ai * fo_state[1, c, 1]
-            fo_state[1, c, 0] = v1
-            fo_state[1, c, 1] = d
-            # vel = Hc(v1)
-            vel = gh0 * v1 + gh1 * fo_state[2, c, 0] + ah * fo_state[2, c, 1]
-            fo_state[2, c, 0] = v1
-            fo_state[2, c, 1] = vel
-            # w = Hc(u)
-            w = gh0 * u + gh1 * fo_state[3, c, 0] + ah * fo_state[3, c, 1]
-            fo_state[3, c, 0] = u
-            fo_state[3, c, 1] = w
-            # acc = Hc(w)
-            acc = gh0 * w + gh1 * fo_state[4, c, 0] + ah * fo_state[4, c, 1]
-            fo_state[4, c, 0] = w
-            fo_state[4, c, 1] = acc
-            out0[t, c] = d
-            out1[t, c] = vel
-            out2[t, c] = acc
+            u[c] = x[t, c]
+        chain_tick(n_ch, u, sos, zs, integ, hp, fo, o0, o1, o2)
+        for c in range(n_ch):
+            out0[t, c] = o0[c]
+            out1[t, c] = o1[c]
+            out2[t, c] = o2[c]
+    states_from_local(zs, sos_state)
+    states_from_local(fo, fo_state)
 
 
 def motion_chain_block_py(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2):

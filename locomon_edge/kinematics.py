@@ -324,22 +324,26 @@ class MotionFrontEnd:
 
     slot 0/1/2 = displacement/velocity/acceleration (plain form) or velocity/acceleration/jerk
     (derivative form) of H[q], H the common filter of :class:`~locomon_edge.dsp.MotionChain`.
-    ``process(values)`` returns views valid until the next call.
+    The chain is linear and time-invariant, so it runs on the fitted channels (``kin.used``,
+    fewer than the quantities) and the kinematics after it: slot_k(q) = M slot_k(s)
+    (``chain`` has one channel per used channel). ``process(values)`` returns views valid
+    until the next call.
     """
 
     def __init__(self, kin: Kinematics, fs_hz: float, band_hz, highpass_order: int, lowpass_order: int,
                  leak_corner_hz: float, derivative: bool, gravity_correction: bool):
         self.kin = kin
         self.fs_hz = float(fs_hz)
-        n_q = len(kin.names)
         base = bandpass_sos(band_hz, highpass_order, lowpass_order, fs_hz)
-        self.chain = MotionChain(n_q, fs_hz, band_hz, max(highpass_order, lowpass_order), leak_corner_hz, derivative, sos=base)
+        self.chain = MotionChain(kin.used.size, fs_hz, band_hz, max(highpass_order, lowpass_order), leak_corner_hz,
+                                 derivative, sos=base)
         self.gravity = bool(gravity_correction) and kin.angle_dofs.size > 0
         self.gchain = None
         if self.gravity:
             self.gchain = MotionChain(kin.angle_dofs.size, fs_hz, band_hz, max(highpass_order, lowpass_order),
                                       leak_corner_hz, False, sos=sos_integrate2(self.chain.sos, fs_hz))
-        self._out = None
+        self._m_local = Csr(kin.M)  # M over the used channels' own index (the chain's columns)
+        self._out = np.zeros((3, 0, len(kin.names)))
 
     @property
     def slot_names(self):
@@ -358,14 +362,18 @@ class MotionFrontEnd:
             if self.gchain is not None:
                 self.gchain.reset()
             return
-        row = np.asarray(values0, dtype=float)[None, :]
-        self.chain.reset(self.kin.accelerations(row)[0])
+        row = self.kin._check(np.asarray(values0, dtype=float)[None, :])
+        self.chain.reset(row[0, self.kin.used])
         if self.gchain is not None:
             self.gchain.reset()  # angular accelerations have zero mean: start at rest
 
     def process(self, values):
-        q = np.ascontiguousarray(self.kin.accelerations(values))
-        s0, s1, s2 = self.chain.process(q)
+        values = self.kin._check(values)
+        n = values.shape[0]
+        if self._out.shape[1] < n:
+            self._out = np.zeros((3, max(n, 2 * self._out.shape[1]), len(self.kin.names)))
+        c = self.chain.process(np.ascontiguousarray(values[:, self.kin.used]))
+        s0, s1, s2 = (self._m_local.apply(c[k], self._out[k, :n]) for k in range(3))
         if self.gchain is not None:
             alpha = np.ascontiguousarray(self.kin.angular_accelerations(values))
             g0, g1, g2 = self.gchain.process(alpha)

@@ -230,3 +230,24 @@ def test_checkpoint_inside_a_lost_frame_stretch_continues_exactly(cfg, channels)
         second.step(blk)
     assert np.array_equal(as_array(second), as_array(full))
     assert [m.rls.n_updates for m in second.modules] == [m.rls.n_updates for m in full.modules]
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_estimate_values_are_the_estimates_values_to_the_bit(cfg, channels, fused):
+    """The history's cheap path (analyze) gives exactly the records' estimates, in their order,
+    at the prior, mid-stream and after the known-term (yaw) corrections have built up."""
+    core = MonitoringCore(cfg, fused=fused)
+    keys = [(e.bogie, e.module, e.name) for e in core.estimates()]
+    assert core.estimate_keys() == keys
+    assert np.array_equal(core.estimate_values(), [e.estimate for e in core.estimates()])
+    checked = 0
+    for i, blk in enumerate(blocks(channels, 700)):
+        core.step(blk)
+        if i % 3 == 2:
+            values = core.estimate_values()  # before estimates(): the solve happens here
+            est = core.estimates()
+            assert [(e.bogie, e.module, e.name) for e in est] == keys
+            assert np.array_equal(values, [e.estimate for e in est])
+            checked += 1
+    assert checked >= 3 and any(m.known_acc.any() for m in core.modules)
+    assert len(set(np.round(values, 6))) > len(keys) // 2  # not all at a trivial value

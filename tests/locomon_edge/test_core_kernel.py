@@ -151,3 +151,60 @@ def test_estimate_records_are_ordinary_frozen_records(cfg, channels):
         assert type(e) is ParameterEstimate and e == made and hash(e) == hash(made) and repr(e) == repr(made)
     with pytest.raises(dataclasses.FrozenInstanceError):
         est[0].estimate = 1.0
+
+
+def test_combination_stats_equals_its_twin_and_the_quadratic_forms():
+    from locomon_edge.core_kernel import combination_stats, combination_stats_py
+
+    rng = np.random.default_rng(3)
+    n = 7
+    A = rng.normal(size=(n, n))
+    cov_n, P_n = A @ A.T, np.linalg.inv(A @ A.T + np.eye(n))
+    scale = rng.uniform(1e3, 1e7, n)
+    d0 = rng.uniform(0.5, 2.0, n) * scale * scale
+    W = rng.normal(size=(4, n))
+    W[3] = 0.0  # den = 0: resolution 1
+    outs = []
+    for f in (combination_stats, combination_stats_py):
+        sd, rs = np.empty(4), np.empty(4)
+        f(W, cov_n, P_n, scale, d0, sd, rs)
+        outs.append((sd, rs))
+    assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1])
+    S = np.diag(scale)
+    cov, P = S @ cov_n @ S, S @ P_n @ S
+    want_sd = [np.sqrt(w @ cov @ w) for w in W]
+    want_rs = [np.sqrt((w @ P @ w) / ((w * d0) @ w)) for w in W[:3]] + [1.0]
+    assert np.allclose(outs[0][0], want_sd, rtol=1e-12) and np.allclose(outs[0][1], want_rs, rtol=1e-12)
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.999])
+def test_known_accumulate_equals_its_twin_and_the_discounted_sum(lam):
+    from locomon_edge.core_kernel import known_accumulate, known_accumulate_py
+
+    rng = np.random.default_rng(5)
+    n, n_k, n_p = 40, 2, 3
+    K, X = rng.normal(size=(n, n_k)), rng.normal(size=(n, n_p))
+    W = (rng.random(n) > 0.3).astype(float)
+    used = int((W > 0).sum())
+    acc0 = rng.normal(size=(n_k, n_p))
+    outs = []
+    for f in (known_accumulate, known_accumulate_py):
+        acc = acc0.copy()
+        f(K, X, W, lam, used, acc)
+        outs.append(acc)
+    if lam == 1.0:
+        assert np.array_equal(outs[0], outs[1])
+    else:  # numba's float ** int (repeated products) and Python's pow() round differently
+        assert np.allclose(outs[0], outs[1], rtol=1e-13, atol=0)
+    after = np.cumsum((W > 0)[::-1])[::-1] - (W > 0)  # used ticks after each tick
+    want = lam ** used * acc0 + K.T @ (X * (W * lam ** after)[:, None])
+    assert np.allclose(outs[0], want, rtol=1e-12, atol=1e-12)
+
+
+def test_an_old_checkpoint_is_refused_with_its_version():
+    cfg = load_config(None, {"sensors.layout": "recommended"})
+    core = MonitoringCore(cfg)
+    st = core.state_dict()
+    st["meta/version"] = np.array(1)
+    with pytest.raises(ValueError, match="state version 1"):
+        MonitoringCore(cfg).load_state_dict(st)

@@ -6,6 +6,7 @@ import pytest
 
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
+from locomon_edge.dsp import MotionChain
 from locomon_edge.kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos, sos_integrate2
 from locomon_edge.vehicle import G
 
@@ -141,8 +142,10 @@ def test_gravity_correction_cancels_a_tilt_only_input(cfg, derivative, exact):
         fe = MotionFrontEnd(kin, FS, (0.4, 25.0), 3, 2, 0.1, derivative, grav)
         fe.reset(vals[0])
         out[grav] = [x.copy() for x in fe.process(vals)]
-    ref_fe = MotionFrontEnd(kin, FS, (0.4, 25.0), 3, 2, 0.1, derivative, False)
-    ref = [x.copy() for x in ref_fe.chain.process(q_true)]
+    # the same chain (MotionFrontEnd's filters) on the quantities themselves
+    ref_chain = MotionChain(len(core.quantity_names), FS, (0.4, 25.0), 3, 0.1, derivative,
+                            sos=bandpass_sos((0.4, 25.0), 3, 2, FS))
+    ref = [x.copy() for x in ref_chain.process(q_true)]
     checked = 0
     for name in ("A.lateral.output", "A.lateral.Kpy1", "A.yaw.Kpy3", "A.lateral.Csy"):
         col = core.quantity_names.index(name)
@@ -184,3 +187,26 @@ def test_csr_kernel_equals_its_python_twin_and_the_dense_product():
     twin_acc = got.copy()
     csr_apply_py(x, c.cols, c.indptr, c.indices, c.data, twin_acc, -2.0, True)
     assert np.allclose(twin_acc, acc, rtol=1e-15, atol=1e-15)
+
+
+@pytest.mark.parametrize("derivative", [True, False])
+def test_front_end_on_channels_equals_the_chain_on_the_quantities(cfg, derivative):
+    """The chain runs on the used channels and M after it (slot_k(M s) = M slot_k(s), the chain
+    being LTI): the same as filtering the quantities themselves, restart included, to rounding."""
+    core = MonitoringCore(cfg)
+    kin = core.kin
+    rng = np.random.default_rng(11)
+    vals = np.zeros((3000, kin.n_channels_all))
+    vals[:, kin.used] = np.cumsum(rng.normal(size=(3000, kin.used.size)), axis=0) * 0.01 + 9.8
+    fe = MotionFrontEnd(kin, FS, (0.4, 25.0), 3, 2, 0.1, derivative, False)
+    assert fe.chain.n_channels == kin.used.size < len(kin.names)
+    fe.reset(vals[0])
+    first = [x.copy() for x in fe.process(vals[:1700])]  # views of the front end's buffers: copy
+    got = [np.concatenate([a, b]) for a, b in zip(first, fe.process(vals[1700:]))]
+    ref_chain = MotionChain(len(kin.names), FS, (0.4, 25.0), 3, 0.1, derivative, sos=bandpass_sos((0.4, 25.0), 3, 2, FS))
+    q = kin.accelerations(vals)
+    ref_chain.reset(q[0])
+    ref = ref_chain.process(q)
+    for k in range(3):
+        scale = np.abs(ref[k]).max()
+        assert scale > 0 and np.abs(got[k] - ref[k]).max() <= 1e-9 * scale, k
