@@ -21,6 +21,7 @@ Error and remote frames are kept and flagged, so the assembler can count them.
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -138,11 +139,13 @@ def iter_frame_batches(path: str | Path, batch_size: int = 4096) -> Iterator[Fra
     InputError.
 
     BLF goes through the fast reader :mod:`locomon_edge.blf` (the same frames as python-can's
-    reader, see :func:`iter_frame_batches_python_can`), the text logs through python-can."""
+    reader, see :func:`iter_frame_batches_python_can`), the text logs through python-can; with
+    ``LOCOMON_BLF_READER=python-can`` in the environment BLF goes through python-can too (A/B
+    benchmarks, or a file the fast reader refuses)."""
     if batch_size < 1:
         raise ValueError("batch_size must be >= 1")
     path = Path(path)
-    if path.suffix.lower() == ".blf":
+    if path.suffix.lower() == ".blf" and os.environ.get("LOCOMON_BLF_READER", "fast") != "python-can":
         if not path.is_file():
             raise InputError(f"{path}: recording not found")
         from .blf import iter_blf_batches

@@ -111,3 +111,15 @@ def test_python_can_path_reports_a_bad_line_after_the_frames_before(tmp_path):
         for x in iter_frame_batches(path, 4):
             got.append(x)
     assert sum(len(x) for x in got) == 10
+
+
+def test_environment_selects_the_python_can_blf_reader(tmp_path, monkeypatch):
+
+    path = tmp_path / "rec.blf"
+    write_frames(path, sample_batch(10))
+    truncated = tmp_path / "cut.blf"
+    truncated.write_bytes(path.read_bytes()[:-30])
+    with pytest.raises(InputError, match="truncated"):  # only the fast reader notices a truncated file
+        list(iter_frame_batches(truncated))
+    monkeypatch.setenv("LOCOMON_BLF_READER", "python-can")
+    assert len(read_frames(truncated)) == len(read_frames(path)) - 1
