@@ -103,7 +103,7 @@ def accumulate_ticks(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_
     bogie into ``bogie_valid``. ``at_range_m_s2`` (c,) = at_range_fraction x range. Returns the
     number of ticks taken (a window end stops it)."""
     n, c = values.shape
-    stop = min(n, start + max_ticks)
+    stop = max(start, min(n, start + max_ticks))  # max_ticks <= 0 (a restored window past its end): none
     nb = valid.shape[1]
     for i in range(start, stop):
         for b in range(nb):
@@ -136,7 +136,7 @@ def accumulate_ticks(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_
 def accumulate_ticks_py(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_valid, max_ticks):
     """Plain-Python twin of :func:`accumulate_ticks` (for tests)."""
     n = values.shape[0]
-    stop = min(n, start + max_ticks)
+    stop = max(start, min(n, start + max_ticks))
     for i in range(start, stop):
         bogie_valid += np.asarray(valid[i], dtype=np.int64)
     cols = np.asarray(valid, dtype=bool)[start:stop][:, bogie_col]

@@ -192,13 +192,13 @@ def test_tick_kernel_equals_its_python_twin():
         bogie_valid = np.zeros(2, np.int64)
         takes = []
         start = 0
-        for max_ticks in (1, 40, 3, 1000, 17, 1000):  # a window end stops it; batches carry the state
+        for max_ticks in (1, 40, 0, 3, -5, 1000, 17, 1000):  # a window end stops it; batches carry the state
             take = kernel(v, valid, start, bogie_col, at_range, acc, bogie_valid, max_ticks)
             takes.append(take)
             start += take
         out.append((acc, bogie_valid, takes))
     (a, bv_a, t_a), (b, bv_b, t_b) = out
-    assert t_a == t_b == [1, 40, 3, 206, 0, 0]
+    assert t_a == t_b == [1, 40, 0, 3, 0, 206, 0, 0]
     np.testing.assert_array_equal(bv_a, bv_b)
     assert bv_a.tolist() == valid.sum(axis=0).tolist()
     np.testing.assert_array_equal(a, b)
@@ -297,3 +297,16 @@ def test_report_version_changes_exactly_when_the_report_can(config):
     ver = mon.report_version
     mon.process(block(x[:10], 3 * FS), integrators={"B.frame_disp_y": 0.0})
     assert mon.report_version == ver  # an integrator judged without a change: same report
+
+
+def test_a_restored_window_past_its_end_is_judged_at_the_next_block(config):
+    v = config.vehicle
+    mon = SensorMonitor(config.diagnosis.sensors, v, FS)
+    rng = np.random.default_rng(14)
+    mon.process(block(vibration(v, 500, rng), 0))
+    state = mon.state_dict()
+    state["ticks_in_window"] = mon.window_ticks + 250  # e.g. checkpointed with a longer window_s
+    mon.load_state_dict(state)
+    mon.process(block(vibration(v, 100, rng), 500))
+    assert mon.ticks_in_window == 100  # the old window ended first, then the block started a new one
+    assert np.isfinite(mon.report().std_m_s2["A.axlebox_1L.z"])
