@@ -284,6 +284,45 @@ class _Rows:
                           self.flags[:n])
 
 
+_MAX_ROWS = 1 << 16  # rows allocated at a time (a larger batch is joined from several)
+
+
+class _Batcher:
+    """Cuts the kernel's rows into batches of ``batch_size`` frames."""
+
+    def __init__(self, batch_size: int, start_s: float, counts: np.ndarray):
+        self.batch_size = batch_size
+        self.start_s = start_s
+        self.counts = counts
+        self.parts: list = []
+        self.have = 0
+        self.rows = _Rows(min(batch_size, _MAX_ROWS))
+
+    def _take(self) -> None:
+        if self.rows.n:
+            self.parts.append(self.rows.batch(self.start_s, self.counts[STAT_BIG_TICKS] > 0))
+            self.have += self.rows.n
+
+    def _join(self):
+        from .canlog import FrameBatch
+
+        parts, self.parts, self.have = self.parts, [], 0
+        return parts[0] if len(parts) == 1 else FrameBatch.concat(parts)
+
+    def full(self):
+        """After the kernel filled ``rows``: a whole batch, or None (more rows allocated)."""
+        self._take()
+        out = self._join() if self.have >= self.batch_size else None
+        self.rows = _Rows(min(self.batch_size - self.have, _MAX_ROWS))
+        return out
+
+    def rest(self):
+        """The frames not yet handed out (a short batch), or None."""
+        self._take()
+        self.rows = _Rows(0)
+        return self._join() if self.parts else None
+
+
 class BlfReader:
     """Iterate the frames of a BLF file in batches; ``stats`` counts what was skipped."""
 
@@ -324,7 +363,7 @@ class BlfReader:
             start_s = float(systemtime_to_timestamp(header[14:22]))
             f.read(header[1] - FILE_HEADER_STRUCT.size)  # python-can: a size < 72 reads the rest
             stats = self._counts
-            rows = _Rows(batch_size)
+            out = _Batcher(batch_size, start_s, stats)
             tail = b""
             truncated = None
             while True:
@@ -337,8 +376,8 @@ class BlfReader:
                 signature, _, _, obj_size, obj_type = OBJ_HEADER_BASE_STRUCT.unpack(obj)
                 if signature != b"LOBJ":
                     raise_after = f"no LOBJ signature at byte {f.tell() - 16}"
-                    if rows.n:
-                        yield rows.batch(start_s, stats[STAT_BIG_TICKS] > 0)
+                    if (b := out.rest()) is not None:
+                        yield b
                     raise self._fail(raise_after)
                 want = obj_size - OBJ_HEADER_BASE_STRUCT.size
                 body = f.read(want)
@@ -360,8 +399,8 @@ class BlfReader:
                     try:
                         chunk = zlib.decompressobj().decompress(payload)
                     except zlib.error as e:
-                        if rows.n:
-                            yield rows.batch(start_s, stats[STAT_BIG_TICKS] > 0)
+                        if (b := out.rest()) is not None:
+                            yield b
                         raise self._fail(f"corrupt container at byte {f.tell() - obj_size}: {e}") from e
                 else:
                     self.unknown_compression += 1
@@ -372,18 +411,18 @@ class BlfReader:
                 arr = np.frombuffer(buf, np.uint8)
                 pos = 0
                 while True:
-                    n, pos, status = parse_objects(arr, pos, start_s, rows.n, rows.ts, rows.ticks, rows.ten_us,
-                                                   rows.channel, rows.arb, rows.is_fd, rows.dlc, rows.data,
-                                                   rows.flags, stats)
-                    rows.n = n
+                    rows = out.rows
+                    rows.n, pos, status = parse_objects(arr, pos, start_s, rows.n, rows.ts, rows.ticks, rows.ten_us,
+                                                        rows.channel, rows.arb, rows.is_fd, rows.dlc, rows.data,
+                                                        rows.flags, stats)
                     if status == ST_FULL:
-                        yield rows.batch(start_s, stats[STAT_BIG_TICKS] > 0)
-                        rows = _Rows(batch_size)
+                        if (b := out.full()) is not None:
+                            yield b
                         continue
                     if status == ST_NEED_MORE:
                         break
-                    if rows.n:
-                        yield rows.batch(start_s, stats[STAT_BIG_TICKS] > 0)
+                    if (b := out.rest()) is not None:
+                        yield b
                     what = {ST_NO_OBJECT: "no object where the next one must start",
                             ST_ZERO_SIZE: "an object of size 0",
                             ST_BAD_CHANNEL: "a channel number past 32768"}[int(status)]
@@ -395,10 +434,11 @@ class BlfReader:
                 truncated = f"the file ends inside an object ({len(tail)} bytes of it)"
             if truncated is None and f.tell() < stated_size:
                 truncated = f"the file has {f.tell()} bytes, its header says {stated_size}"
-            if rows.n:
-                yield rows.batch(start_s, stats[STAT_BIG_TICKS] > 0)
+            if (b := out.rest()) is not None:
+                yield b
             if truncated:
                 raise self._fail(f"truncated: {truncated}")
+
 
 def iter_blf_batches(path: str | Path, batch_size: int = 4096) -> Iterator:
     """The frames of a BLF file in batches of ``batch_size`` (see :class:`BlfReader`)."""

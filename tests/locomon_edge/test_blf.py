@@ -451,3 +451,10 @@ def test_every_cut_between_two_containers_equals_python_can(tmp_path):
         assert_same(FrameBatch.concat(fast), FrameBatch.concat(ref))
         n = len(FrameBatch.concat(fast))
         assert n == 5, cut
+
+
+def test_batches_larger_than_one_allocation_are_joined(tmp_path, monkeypatch):
+    monkeypatch.setattr(blf, "_MAX_ROWS", 5)  # rows are allocated 5 at a time (64 Ki in use)
+    path = tmp_path / "rec.blf"
+    write_frames(path, mixed_batch(203, seed=9, t0=1.7e9))
+    assert_equal_to_python_can(path, batch_sizes=(3, 5, 12, 4096))
