@@ -425,7 +425,7 @@ class BlfReader:
                         yield b
                     what = {ST_NO_OBJECT: "no object where the next one must start",
                             ST_ZERO_SIZE: "an object of size 0",
-                            ST_BAD_CHANNEL: "a channel number past 32768"}[int(status)]
+                            ST_BAD_CHANNEL: "a bus number past 32767"}[int(status)]
                     raise self._fail(f"{what} (container ending at byte {f.tell()})")
                 tail = buf[pos:]
                 if truncated:

@@ -14,6 +14,9 @@ Stable interface::
         batch.data            # uint8 (n, 64) payload, zero padded
         batch.flags           # uint8 (n,)    FLAG_ERROR | FLAG_REMOTE | FLAG_EXTENDED
 
+BLF files are read by :mod:`locomon_edge.blf` (numba, no python-can import; the same frames as
+python-can's reader, ~9x less CPU: 0.12 s for the 108 s paper case); ASC and candump logs by python-can.
+
 Bus numbers: python-can reports BLF/ASC channels as 0-based integers (BLF channel 1 -> 0);
 candump logs name the interface (``can1``, ``vcan0``): the trailing digits give the number.
 Error and remote frames are kept and flagged, so the assembler can count them.

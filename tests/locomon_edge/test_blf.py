@@ -421,7 +421,7 @@ def test_zero_size_object_and_huge_channel_are_errors_not_a_hang(tmp_path):
     assert len(FrameBatch.concat(got)) == 1
     p = tmp_path / "channel.blf"
     p.write_bytes(blf_bytes(good + obj(1, struct.pack("<HBBL8s", 40000, 0, 8, 0x123, bytes(8)), 20), []))
-    with pytest.raises(InputError, match="channel"):
+    with pytest.raises(InputError, match="bus number past 32767"):
         list(iter_frame_batches(p))
 
 
@@ -441,16 +441,15 @@ def test_every_cut_between_two_containers_equals_python_can(tmp_path):
     body_fd64 = struct.pack("<BBBBLLLLLLLHBBL", 2, 9, 12, 0, 0x456, 0, 0x3000, 0, 0, 0, 0, 0, 0, 0, 0) + bytes(12)
     body_err = struct.pack("<HHLBBBxLLH2x8s", 1, 0, 0, 0, 0, 4, 0, 0x12, 0, b"errdata!")
     stream = b"".join([obj(1, body_can, 100, 1, 2, pad=2), obj(100, body_fd, 200, 2, 2), obj(96, bytes(30), 250),
-                       obj(101, body_fd64, 300, 2, 1, pad=1), obj(73, body_err, 400, 1, 2), obj(86, body_can + bytes(8), 500)])
+                       obj(101, body_fd64, 300, 2, 1, pad=1), obj(73, body_err, 400, 1, 2),
+                       obj(86, body_can + bytes(8), 500)])
     path = tmp_path / "cut.blf"
-    n = None
     for cut in range(1, len(stream)):
         path.write_bytes(blf_bytes(stream, [cut], methods=[0, 2]))
         fast, ref, err_fast, err_ref = read_both(path, 4096)
         assert err_fast is None and err_ref is None, cut
         assert_same(FrameBatch.concat(fast), FrameBatch.concat(ref))
-        n = len(FrameBatch.concat(fast))
-        assert n == 5, cut
+        assert len(FrameBatch.concat(fast)) == 5, cut
 
 
 def test_batches_larger_than_one_allocation_are_joined(tmp_path, monkeypatch):
