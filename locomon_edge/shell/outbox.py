@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .memory import write_npy
+
 log = logging.getLogger(__name__)
 
 SEQ_BLOCK = 1000
@@ -43,13 +45,11 @@ CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
 """
 
 
-def npz_bytes(arrays: dict) -> bytes:
+def npz_bytes(arrays: dict) -> memoryview:
     """``arrays`` as .npz bytes (``np.load`` reads them): int16 members (a raw window's counts, noise
     that deflate shrank by 5 % for ~120 ms of writer CPU per 30-s window) stored, the others
     (sample index, scale) deflated at level 1. Raw windows are rare in service; the CPU is not."""
     import zipfile
-
-    from numpy.lib import format as npformat
 
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
@@ -60,8 +60,8 @@ def npz_bytes(arrays: dict) -> bytes:
                 member = zipfile.ZipInfo(member, date_time=time.localtime()[:6])
                 member.compress_type = zipfile.ZIP_STORED
             with zf.open(member, "w", force_zip64=True) as f:
-                npformat.write_array(f, a, allow_pickle=False)
-    return buf.getvalue()
+                write_npy(f, a)  # from the array's buffer in slices, no whole copy (shell/memory.py)
+    return buf.getbuffer().toreadonly()  # the archive itself, not a copy (sqlite takes it as a BLOB)
 
 
 def _malloc_trim() -> None:
@@ -109,6 +109,8 @@ class Outbox:
         self.evicted = {"snapshot": 0, "alarm": 0, "raw_window": 0}
         self.written = 0
         self.write_errors = 0
+        self._raw_queued = 0  # loop thread only
+        self._raw_done = 0  # writer thread only
         self._thread = threading.Thread(target=self._writer, name="outbox-writer", daemon=True)
         self._local = threading.local()
         self._thread.start()
@@ -131,16 +133,24 @@ class Outbox:
 
     def add_raw_window(self, alarm_seq: int, sample_index: int, meta: dict, arrays: dict) -> None:
         """Queue a raw window: ``arrays`` (numpy) are compressed to .npz on the writer thread."""
-        self._put(("raw", alarm_seq, self.clock(), sample_index, json.dumps(meta), arrays))
+        if self._put(("raw", alarm_seq, self.clock(), sample_index, json.dumps(meta), arrays)):
+            self._raw_queued += 1
+
+    @property
+    def raw_in_flight(self) -> int:
+        """Raw windows queued and not yet written and freed (the loop captures one at a time)."""
+        return self._raw_queued - self._raw_done
 
     def ack(self, upto_seq: int) -> None:
         self._put(("ack", int(upto_seq)))
 
-    def _put(self, item) -> None:
+    def _put(self, item) -> bool:
         try:
             self._queue.put_nowait(item)
+            return True
         except queue.Full:
             self.dropped += 1
+            return False
 
     @property
     def depth(self) -> int:
@@ -211,8 +221,11 @@ class Outbox:
                         self._retention(con, now)
                     except sqlite3.Error as e:
                         log.error("outbox retention failed: %s", e)
-                if any(it[0] == "raw" for it in items):
+                n_raw = sum(1 for it in items if it[0] == "raw")
+                items = it = None  # free the batch's raw windows now, not when the next record arrives
+                if n_raw:
                     _malloc_trim()  # the compression's buffers, freed, would stay resident in this thread's arena
+                    self._raw_done += n_raw
                 for w in waiters:
                     w.set()
                 if stop:

@@ -483,6 +483,12 @@ class Daemon:
                 keep.append((seq, first, last))
                 continue
             if (first, last) not in windows:
+                # one window (3.5 MB) at a time in the outbox writer, unless the ring is about to
+                # overwrite this one: four alarms raised together lifted the peak RSS by 14 MB
+                if (windows or getattr(self.outbox, "raw_in_flight", 0)) and not force \
+                        and head - first < self.raw.n - 2 * self.rate:
+                    keep.append((seq, first, last))
+                    continue
                 windows[(first, last)] = self.raw.window(first, last)  # int16 counts; -32768 = n/a
             idx, counts = windows[(first, last)]
             meta = {"alarm_seq": seq, "first_sample": first, "last_sample": last, "rate_hz": self.rate,

@@ -1,0 +1,62 @@
+"""Raw-window writing without whole copies: the same .npy bytes as np.save, read back by np.load."""
+
+import io
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from locomon_edge.shell.memory import write_npy
+from locomon_edge.shell.outbox import npz_bytes
+
+
+def _arrays():
+    rng = np.random.default_rng(3)
+    c = rng.integers(-32768, 32767, size=(3000, 54), dtype=np.int16)
+    return {
+        "counts": c,
+        "fortran": np.asfortranarray(rng.standard_normal((7, 5))),
+        "strided": c[::3, 1::2],
+        "sample_index": np.arange(10, 3010, dtype=np.int64),
+        "scalar": np.array(2.5),
+        "empty": np.zeros((0, 4), np.int16),
+    }
+
+
+@pytest.mark.parametrize("name", list(_arrays()))
+def test_write_npy_gives_the_bytes_of_np_save(name):
+    a = _arrays()[name]
+    ours, ref = io.BytesIO(), io.BytesIO()
+    write_npy(ours, a)
+    np.save(ref, a, allow_pickle=False)
+    assert ours.getvalue() == ref.getvalue()
+
+
+def test_npz_of_a_raw_window_reads_back_exactly():
+    arrays = _arrays()
+    blob = npz_bytes(arrays)
+    with np.load(io.BytesIO(bytes(blob))) as z:
+        assert sorted(z.files) == sorted(arrays)
+        for k, a in arrays.items():
+            assert z[k].dtype == a.dtype and z[k].shape == a.shape
+            assert np.array_equal(z[k], a)
+
+
+def test_object_arrays_are_refused():
+    with pytest.raises(ValueError, match="object"):
+        write_npy(io.BytesIO(), np.array([None, 1], dtype=object))
+
+
+def test_no_whole_copy_of_the_window_is_made():
+    counts = np.zeros((30000, 54), np.int16)  # 3.24 MB, as a 30-s raw window
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        base = tracemalloc.get_traced_memory()[0]
+        blob = npz_bytes({"counts": counts})
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    # the stored archive itself (~counts.nbytes, it is ZIP_STORED) and slices; a copy would double it
+    assert len(blob) >= counts.nbytes
+    assert peak < 1.5 * counts.nbytes, peak
