@@ -44,7 +44,7 @@ T_NP, T_NK, T_QOUT, T_RLS_OFF, T_PAR_OFF, T_KN_OFF, T_ACC_OFF, T_COL_OFF, T_COL_
 T_N = 9
 
 
-CHUNK_TICKS = 32  # ticks per pass of the products (their rows stay in L1)
+CHUNK_TICKS = 16  # ticks per pass of the products (measured: 16 ~1.5x faster than 32 or 12 on this core)
 
 
 def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_gsec: int, per_tick: int,
