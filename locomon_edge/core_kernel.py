@@ -53,7 +53,7 @@ def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_g
     modules of n_params + n_known + 2; ``n_used`` channels through the chain)."""
     fixed = 2 * n_sec * n_used + 10 * n_used + 2 * n_gsec * n_ang + 10 * n_ang + 4 * n_used + 4 * n_ang + n_ch
     chunk = CHUNK_TICKS * (3 * n_used + n_q + 3 * n_ang + 1)
-    return fixed + chunk + n_ticks * (per_tick + n_ch)
+    return fixed + chunk + n_ticks * (per_tick + n_ch + 1)
 
 
 @njit(cache=True)
@@ -201,7 +201,8 @@ def core_block(values, valid, reset, hold, used_ch,
     xT, o = _carve2(work, o, n_q, CH)  # the slot each quantity needs, gravity corrected
     gT, o = _carve2(work, o, 3 * n_ang, CH)  # gravity chain slots k * n_ang + a
     acc, o = _carve1(work, o, CH)
-    bad, o = _carve2(work, o, n, n_ch)  # 1.0 where a value was lost
+    bad, o = _carve2(work, o, n, n_ch)  # 1.0 where a value was lost (rows of ticks with tbad only)
+    tbad, o = _carve1(work, o, n)  # 1.0: the tick lost a value
     base = o
     # -- restart: the band-pass in the steady state of the first held row (the reference _fill)
     if reset or ctr[K_STARTED] == 0:
@@ -227,24 +228,28 @@ def core_block(values, valid, reset, hold, used_ch,
         states_to_local(gsos_state, gzs)
         states_to_local(gfo_state, gfo)
     nbad_block = 0
+    for c in range(n_ch):
+        f[c] = hold[c]  # f: the held row, carried from tick to tick (hold written back at the end)
     o_mod = base
     for t0 in range(0, n, CH):
         m_t = min(CH, n - t0)
         for i in range(m_t):
             t = t0 + i
             # -- NaN hold
+            nb = 0
             for c in range(n_ch):
                 v = values[t, c]
                 if math.isfinite(v):
-                    bad[t, c] = 0.0
+                    f[c] = v
                 else:
-                    bad[t, c] = 1.0
-                    nbad_block += 1
-                    v = hold[c]
-                    if not math.isfinite(v):
-                        v = 0.0
-                f[c] = v
-                hold[c] = v
+                    nb += 1
+                    if not math.isfinite(f[c]):
+                        f[c] = 0.0
+            tbad[t] = 1.0 if nb > 0 else 0.0
+            if nb > 0:  # rare: which channels
+                nbad_block += nb
+                for c in range(n_ch):
+                    bad[t, c] = 0.0 if math.isfinite(values[t, c]) else 1.0
             # -- the chain on the used channels, vectorised across channels
             for u in range(n_u):
                 xc[u] = f[used_ch[u]]
@@ -326,6 +331,8 @@ def core_block(values, valid, reset, hold, used_ch,
                     h0[nr - 1] = z0
                     for j in range(n_k):
                         K[t, j] = xT[kn_q[k0 + j], i]
+    for c in range(n_ch):
+        hold[c] = f[c]
     states_from_local(zs, sos_state)
     states_from_local(fo, fo_state)
     if gravity:
@@ -364,7 +371,7 @@ def core_block(values, valid, reset, hold, used_ch,
             for b in range(n_bus):
                 if need_bus[m, b] and not valid[t, b]:
                     ok = False
-            if ok and nbad_block > 0:
+            if ok and tbad[t] != 0.0:
                 for j in range(c0, c1):
                     if bad[t, col_idx[j]] != 0.0:
                         ok = False
