@@ -94,7 +94,7 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     (r_ptr, r_col, r_dat) over the full columns, r_sd = sqrt(R_cc), r_bogie the bus of the row's
     channel, r_mean its tracked offset; counts (1 + n_reasons, n_bus) int64 (frames, then per
     reason); out_v, out_valid receive the blanked block, written only when the return value
-    is > 0 (else the block is unchanged); flag (n, n_bus) int64 and work (3 n_ch) scratch."""
+    is > 0 (else the block is unchanged); flag (n, n_bus) int64 and work (4 n_ch) scratch."""
     n, n_ch = v.shape
     n_bus = valid.shape[1]
     if reset:
@@ -120,6 +120,19 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     n_res = r_ptr.shape[0] - 1
     any_block = False
     inf = np.inf
+    # a bus whose fitted columns are one contiguous run (the usual layout) is counted without the
+    # index gather, so that the counting loop vectorises; the counts are the same either way
+    run0 = np.empty(n_bus, np.int64)
+    for b in range(n_bus):
+        j0, j1 = fit_ptr[b], fit_ptr[b + 1]
+        run0[b] = fit_cols[j0] if j1 > j0 else 0
+        for j in range(j0, j1):
+            if fit_cols[j] != fit_cols[j0] + (j - j0):
+                run0[b] = -1
+                break
+    rthr = work[3 * n_ch:4 * n_ch]
+    for c in range(n_ch):
+        rthr[c] = 0.99 * rng[c]
     for t in range(n):
         # |change| from the previous tick (NaN where either is unknown)
         if t == 0:
@@ -134,16 +147,29 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
             nbig = 0
             nv = 0
             nat = 0
-            for j in range(fit_ptr[b], fit_ptr[b + 1]):  # branch-free counts (they vectorise)
-                c = fit_cols[j]
-                ax = abs(v[t, c])
-                d = dcur[c]
-                lc = lim[c]
-                known = (d < inf) & (lc < inf)  # both finite (NaN compares False)
-                nk += known
-                nbig += known & (d > lc)
-                nv += ax < inf
-                nat += ax >= 0.99 * rng[c]  # False for NaN, True for inf (numpy's comparison)
+            if run0[b] >= 0:  # contiguous columns c0 .. c0 + count - 1
+                c0 = run0[b]
+                vt = v[t]
+                for c in range(c0, c0 + fit_ptr[b + 1] - fit_ptr[b]):  # branch-free counts (they vectorise)
+                    ax = abs(vt[c])
+                    d = dcur[c]
+                    lc = lim[c]
+                    known = (d < inf) & (lc < inf)  # both finite (NaN compares False)
+                    nk += known
+                    nbig += known & (d > lc)
+                    nv += ax < inf
+                    nat += ax >= rthr[c]  # False for NaN, True for inf (numpy's comparison)
+            else:
+                for j in range(fit_ptr[b], fit_ptr[b + 1]):
+                    c = fit_cols[j]
+                    ax = abs(v[t, c])
+                    d = dcur[c]
+                    lc = lim[c]
+                    known = (d < inf) & (lc < inf)
+                    nk += known
+                    nbig += known & (d > lc)
+                    nv += ax < inf
+                    nat += ax >= rthr[c]
             fl = 0
             if nk >= 2 and nbig >= minfrac * max(nk, 1):
                 fl |= 1
@@ -371,7 +397,7 @@ class FramePlausibility:
         self._par[P_RTHR] = s.kinematic_residual_m_s2 if rows.size else 0.0
         self._par[P_RALPHA] = 1.0 / max(1.0, s.kinematic_residual_tau_s * self.rate)
         self._counts = np.zeros((1 + len(REASONS), len(self.bogies)), np.int64)
-        self._work = np.zeros(3 * col + 1)
+        self._work = np.zeros(4 * col + 1)
         self._bufs = (np.zeros((0, col)), np.zeros((0, len(self.bogies)), bool), np.zeros((0, len(self.bogies)), np.int64))
         self.reset()
 
