@@ -184,9 +184,31 @@ def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, the
     a2 = tbuf[npad + 7]
     a3 = tbuf[npad + 8]
     i = start
+    all_used = k == stop - start
     while i < stop:
         # gather up to CHUNK used ticks
         m = 0
+        if all_used:  # the usual block: plain copies, four ticks per pass over the rows
+            m = min(CHUNK, stop - i)
+            for j0 in range(0, m - 3, 4):
+                x0 = X[i + j0]
+                x1 = X[i + j0 + 1]
+                x2 = X[i + j0 + 2]
+                x3 = X[i + j0 + 3]
+                for r in range(n):
+                    row = tbuf[r]
+                    row[j0] = x0[r]
+                    row[j0 + 1] = x1[r]
+                    row[j0 + 2] = x2[r]
+                    row[j0 + 3] = x3[r]
+            for j in range(m - m % 4, m):
+                for r in range(n):
+                    tbuf[r, j] = X[i + j, r]
+            for j in range(m):
+                ev[j] = Y[i + j]
+                wv[j] = w[i + j]
+                cv[j] = cw[i + j]
+            i += m
         while i < stop and m < CHUNK:
             c = cw[i]
             if c != 0.0:
