@@ -366,7 +366,10 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
     reason and dropped), the good frames compacted into the scratch arrays ``s_*`` (arrival
     ``arr0 + arr_per_s * timestamp``), then :func:`_assemble`; the emitted ticks are cut into
     blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. Returns (good frames,
-    good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``)."""
+    good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``, the first
+    block's reset flag, and fresh copies of the written ticks' index, values, valid, status: the
+    blocks' arrays, made here because each numpy call costs ~20 us on a CPU whose caches went
+    cold during the 10 ms between slices)."""
     n = ts.shape[0]
     nbus = bus_counts.shape[0]
     other = 0
@@ -410,7 +413,23 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
                          ring_arrival, arrival_by_index,
                          out_idx, out_values, out_valid, out_status, out_reset)
     nblk = _cut_blocks(out_idx, out_reset, m, cuts)
-    return g, k, m, nblk, other
+    first_reset = m > 0 and out_reset[0]
+    return (g, k, m, nblk, other, first_reset, out_idx[:m].copy(), out_values[:m].copy(), out_valid[:m].copy(),
+            out_status[:m].copy())
+
+
+@njit(cache=True)
+def _arrival_span(arrival_by_index, first, last):
+    """(earliest arrival over ticks first..last, arrival of tick last) from the ring by index."""
+    n = arrival_by_index.shape[0]
+    if last - first >= n:
+        first = last - n + 1
+    m = np.inf
+    for i in range(first, last + 1):
+        a = arrival_by_index[i % n]
+        if a < m:
+            m = a
+    return m, arrival_by_index[last % n]
 
 
 @njit(cache=True)
@@ -536,6 +555,7 @@ class TickAssembler:
         self._other_buses: dict[int, int] = {}
         self.frames_total = 0
         self._push_kernel = _push_frames if use_jit else _python_twin_push()
+        self._arrival_span = _arrival_span if use_jit else _arrival_span.py_func
         self._no_exp = np.zeros(0, np.int64)
         self._grow_scratch(1024)
         cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
@@ -547,10 +567,22 @@ class TickAssembler:
             np.empty(cap, np.bool_),
         )
         self._cuts = np.zeros(cap + 1, np.int64)
+        self._push_state = None  # the kernel's state arguments, built at the first push
+
+    def _state_args(self) -> tuple:
+        sc = self._scratch
+        return (self._fids, self._dids, self._scale, self._crc_table, self.bus_counts, self.bad_counts,
+                sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8],
+                self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
+                self.last_values, self.run_missing, self.last_idx, self.last_t,
+                self.cand_valid, self.cand_idx, self.cand_t, self.cand_status, self.cand_fault, self.cand_values,
+                self.cand_arr, self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx,
+                self.ring_emitted_valid, self.ring_arrival, self.arrival_by_index, *self._out, self._cuts)
 
     def _grow_scratch(self, n: int) -> None:
         """Per-frame scratch of the push kernel, for batches of up to ``n`` frames."""
         self._scap = int(n)
+        self._push_state = None
         self._scratch = (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.zeros(n, np.int64),
                          np.zeros(n, np.uint8), np.empty((n, self.max_nch), np.float64), np.empty(n, np.float64),
                          np.empty(n, np.float64), np.empty(n, np.bool_))
@@ -572,16 +604,13 @@ class TickAssembler:
         """The earliest frame arrival (the clock of ``push``'s ``arrival``) among the ticks
         ``first .. last`` (sample indices as assembled, or shifted by multiples of 2^16); inf if
         none of them had a frame or they are older than the last ``ARRIVAL_TICKS`` ticks."""
-        n = ARRIVAL_TICKS
         if last < first:
             return np.inf
-        if last - first >= n:
-            first = last - n + 1
-        a, b = first % n, last % n
-        arr = self.arrival_by_index
-        if a <= b:
-            return float(arr[a : b + 1].min())
-        return float(min(arr[a:].min(), arr[: b + 1].min()))
+        return float(self._arrival_span(self.arrival_by_index, first, last)[0])
+
+    def arrival_span(self, first: int, last: int) -> tuple[float, float]:
+        """(:meth:`first_arrival`, :meth:`arrival_of` ``last``) in one kernel call."""
+        return self._arrival_span(self.arrival_by_index, first, last)
 
     def arrival_of(self, index: int) -> float:
         """The earliest frame arrival of tick ``index`` (inf if it had none)."""
@@ -615,6 +644,7 @@ class TickAssembler:
 
         e = FrameBatch.empty()
         self._call_push(e, self._no_exp, -1, 0.0, 0.0)
+        self._arrival_span(self.arrival_by_index, 0, 0)
         self._run(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, self.max_nch)),
                   np.zeros(0, np.uint8), np.zeros(0, np.bool_), np.zeros(0), False)
 
@@ -640,13 +670,21 @@ class TickAssembler:
         else:
             exp, exp_scalar = self._no_exp, int(expected_bogie)
         a0, ak = (0.0, 0.0) if arrival is None else arrival
-        g, k, m, nblk, other = self._call_push(batch, exp, exp_scalar, float(a0), float(ak))
+        g, k, m, nblk, other, reset0, idx, vals, valid, status = self._call_push(batch, exp, exp_scalar, a0, ak)
         if other:
             ch = np.asarray(batch.channel, np.int64)
             outside = (ch < -1) | (ch >= N_BUS_COUNTS - 1)
             for bus, c in zip(*np.unique(ch[outside], return_counts=True)):
                 self._other_buses[int(bus)] = self._other_buses.get(int(bus), 0) + int(c)
-        blocks = self._blocks(m, nblk)
+        if m == 0:
+            blocks = []
+        elif nblk == 1:
+            blocks = [TickBlock(idx, vals, valid, status, bool(reset0))]
+        else:
+            e = self._cuts[: nblk + 1].tolist()
+            reset = self._out[4]
+            blocks = [TickBlock(idx[a:b], vals[a:b], valid[a:b], status[a:b], bool(reset[a]))
+                      for a, b in zip(e[:-1], e[1:])]
         if k < g:  # the outputs filled up (a long gap bridged in one batch): go on from frame k
             sc = self._scratch
             blocks += self._run(sc[1][k:g], sc[3][k:g], sc[6][k:g], sc[5][k:g], sc[4][k:g], sc[8][k:g], sc[7][k:g],
@@ -654,30 +692,13 @@ class TickAssembler:
         return blocks
 
     def _call_push(self, batch, exp, exp_scalar, a0, ak):
-        sc = self._scratch
+        if self._push_state is None:
+            self._push_state = self._state_args()
         data = batch.data
         if data.dtype != np.uint8 or data.ndim != 2:
             data = np.ascontiguousarray(data, np.uint8).reshape(len(batch), -1)
-        return self._push_kernel(
-            batch.timestamp, batch.channel, batch.arbitration_id, batch.is_fd, batch.dlc, batch.flags, data,
-            exp, exp_scalar, a0, ak, self._fids, self._dids, self._scale, self._crc_table, self.bus_counts,
-            self.bad_counts, sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8],
-            self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
-            self.last_values, self.run_missing, self.last_idx, self.last_t,
-            self.cand_valid, self.cand_idx, self.cand_t, self.cand_status, self.cand_fault, self.cand_values,
-            self.cand_arr, self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx,
-            self.ring_emitted_valid, self.ring_arrival, self.arrival_by_index, *self._out, self._cuts)
-
-    def _blocks(self, m: int, nblk: int) -> list[TickBlock]:
-        """Copies of the ``m`` ticks just written to the outputs, cut at ``self._cuts``."""
-        if m == 0:
-            return []
-        oi, ov, ova, ost, ore = self._out
-        if nblk == 1:
-            return [TickBlock(oi[:m].copy(), ov[:m].copy(), ova[:m].copy(), ost[:m].copy(), bool(ore[0]))]
-        e = self._cuts[: nblk + 1].tolist()
-        return [TickBlock(oi[a:b].copy(), ov[a:b].copy(), ova[a:b].copy(), ost[a:b].copy(), bool(ore[a]))
-                for a, b in zip(e[:-1], e[1:])]
+        return self._push_kernel(batch.timestamp, batch.channel, batch.arbitration_id, batch.is_fd, batch.dlc,
+                                 batch.flags, data, exp, exp_scalar, float(a0), float(ak), *self._push_state)
 
     def flush(self) -> list[TickBlock]:
         """Emit every pending tick (end of a recording)."""
@@ -788,8 +809,11 @@ class BlockGrid:
             if self._pending and (b.reset or b.sample_index[0] != self._pending[-1].sample_index[-1] + 1):
                 out.append(_concat(self._pending))
                 self._pending = []
-            self._pending.append(b)
             last = int(b.sample_index[-1])
+            if not self._pending and (last + 1) % self.ticks == 0:  # ends on the grid: as it is
+                out.append(b)
+                continue
+            self._pending.append(b)
             cut = last - (last + 1) % self.ticks  # largest index <= last that ends a cell
             first = int(self._pending[0].sample_index[0])
             if cut >= first:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from .. import __version__
 from ..canlog import bus_number
@@ -92,6 +93,19 @@ def implausible_frames(core) -> dict:
             "by_bogie": per}
 
 
+@njit(cache=True)
+def _ring_add(values, index, sample_index, block_values):
+    """values[i % n] = float32(block_values[i]), index[i % n] = i for the block's last n samples."""
+    n = values.shape[0]
+    k = sample_index.shape[0]
+    for r in range(max(0, k - n), k):
+        i = sample_index[r]
+        s = i % n
+        index[s] = i
+        for j in range(values.shape[1]):
+            values[s, j] = block_values[r, j]
+
+
 class RawRing:
     """The last ``ticks`` samples of every channel by sample index, for alarm raw windows.
 
@@ -109,6 +123,15 @@ class RawRing:
         self.n = ticks
 
     def add(self, block: TickBlock) -> None:
+        """Keep the block's samples (one kernel call: ~20 us a numpy call on this 1 kHz path when
+        the CPU's caches went cold between 10 ms slices)."""
+        if block.values.dtype == np.float64 and block.sample_index.dtype == np.int64:
+            _ring_add(self.values, self.index, block.sample_index, block.values)
+        else:
+            self.add_numpy(block)
+
+    def add_numpy(self, block: TickBlock) -> None:
+        """The plain-numpy twin of :meth:`add` (slice copies)."""
         idx = block.sample_index[-self.n :]
         vals = block.values[-self.n :]
         k = len(idx)
@@ -201,6 +224,7 @@ class Daemon:
         probe.step(block)
         probe.estimates()
         probe.diagnose()
+        RawRing(self.n_channels, 8).add(block)  # its kernel
         return time.perf_counter() - t0
 
     def _restore(self) -> None:
@@ -399,13 +423,11 @@ class Daemon:
                     self.raw.add(blk)
                     now = time.monotonic()
                     idx = blk.sample_index
-                    first, last = int(idx[0]), int(idx[-1])
-                    a = asm.first_arrival(first, last)
+                    a, a_last = asm.arrival_span(int(idx[0]), int(idx[-1]))
                     if a < now + 1.0:  # inf: no frame in the block (bridged only)
                         lat.append(now - a)
-                        a = asm.arrival_of(last)
-                        if a < now + 1.0:
-                            lat_last.append(now - a)
+                        if a_last < now + 1.0:
+                            lat_last.append(now - a_last)
                     if proc.due():
                         self._diagnose()
             if self._pending_raw:

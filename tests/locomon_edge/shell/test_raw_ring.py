@@ -51,3 +51,29 @@ def test_ring_wraps_inside_a_block_and_keeps_gaps_out():
     idx, got = ring2.window(190, 219)
     np.testing.assert_array_equal(idx, np.r_[190:200, 210:220])
     np.testing.assert_array_equal(got, counts[np.r_[190:200, 210:220]])
+
+
+def test_ring_kernel_matches_its_numpy_twin():
+    """RawRing.add (one kernel call) and add_numpy (slice copies) leave identical rings: blocks
+    wrapping the ring, a gap, a block longer than the ring, NaNs, shuffled indices."""
+    from locomon_edge.shell.runtime import _ring_add
+
+    rng = np.random.default_rng(8)
+    scale = np.full(4, 0.003)
+    a, b = RawRing(4, 97, scale), RawRing(4, 97, scale)
+    values = rng.normal(size=(600, 4))
+    values[rng.random((600, 4)) < 0.05] = np.nan
+    blocks = [np.arange(s, s + 10) for s in range(0, 300, 10)] + [np.arange(320, 450)]  # gap, then > ring
+    blocks.append(rng.permutation(np.arange(450, 470)))
+    for idx in blocks:
+        blk = TickBlock(idx.astype(np.int64), values[idx], np.ones((len(idx), 2), bool),
+                        np.zeros((len(idx), 2), np.uint8), False)
+        a.add(blk)
+        b.add_numpy(blk)
+    np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_array_equal(a.values, b.values)
+    assert a.values.dtype == np.float32 and (a.index >= 0).all()
+    c = RawRing(4, 97, scale)
+    for idx in blocks:  # the plain-Python twin of the kernel itself
+        _ring_add.py_func(c.values, c.index, idx.astype(np.int64), values[idx])
+    np.testing.assert_array_equal(c.values, a.values)
