@@ -51,7 +51,7 @@ def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_g
                   n_used: int) -> int:
     """Floats of the kernel's workspace for a block of ``n_ticks`` (``per_tick`` = sum over
     modules of n_params + n_known + 2; ``n_used`` channels through the chain)."""
-    fixed = 2 * n_sec * n_used + 10 * n_used + 2 * n_gsec * n_ang + 10 * n_ang + 4 * n_used + 4 * n_ang + n_ch
+    fixed = 2 * n_sec * n_used + 10 * n_used + 2 * n_gsec * n_ang + 10 * n_ang + n_used + n_ang + n_ch
     chunk = CHUNK_TICKS * (3 * n_used + n_q + 3 * n_ang + 1)
     return fixed + chunk + n_ticks * (per_tick + n_ch + 1)
 
@@ -189,17 +189,13 @@ def core_block(values, valid, reset, hold, used_ch,
     gzs, o = _carve3(work, o, n_gsec, 2, n_ang)
     gfo, o = _carve3(work, o, 5, 2, n_ang)
     xc, o = _carve1(work, o, n_u)  # a tick's used channels
-    s0, o = _carve1(work, o, n_u)
-    s1, o = _carve1(work, o, n_u)
-    s2, o = _carve1(work, o, n_u)
     xa, o = _carve1(work, o, n_ang)
-    g0, o = _carve1(work, o, n_ang)
-    g1, o = _carve1(work, o, n_ang)
-    g2, o = _carve1(work, o, n_ang)
     f, o = _carve1(work, o, n_ch)  # a tick's held channels
     cT, o = _carve2(work, o, 3 * n_u, CH)  # the chain's slots of a chunk, transposed: k * n_u + c
+    cT0, cT1, cT2 = cT[:n_u], cT[n_u:2 * n_u], cT[2 * n_u:]
     xT, o = _carve2(work, o, n_q, CH)  # the slot each quantity needs, gravity corrected
     gT, o = _carve2(work, o, 3 * n_ang, CH)  # gravity chain slots k * n_ang + a
+    gT0, gT1, gT2 = gT[:n_ang], gT[n_ang:2 * n_ang], gT[2 * n_ang:]
     acc, o = _carve1(work, o, CH)
     bad, o = _carve2(work, o, n, n_ch)  # 1.0 where a value was lost (rows of ticks with tbad only)
     tbad, o = _carve1(work, o, n)  # 1.0: the tick lost a value
@@ -253,19 +249,11 @@ def core_block(values, valid, reset, hold, used_ch,
             # -- the chain on the used channels, vectorised across channels
             for u in range(n_u):
                 xc[u] = f[used_ch[u]]
-            chain_tick(n_u, xc, sos, zs, integ, hp, fo, s0, s1, s2)
-            for u in range(n_u):
-                cT[u, i] = s0[u]
-                cT[n_u + u, i] = s1[u]
-                cT[2 * n_u + u, i] = s2[u]
+            chain_tick(n_u, xc, sos, zs, integ, hp, fo, cT0, cT1, cT2, i)
             if gravity:  # alpha = Q f through the gravity chain
                 for a in range(n_ang):
                     xa[a] = _csr_row(a_ptr, a_col, a_dat, a, f)
-                chain_tick(n_ang, xa, gsos, gzs, integ, hp, gfo, g0, g1, g2)
-                for a in range(n_ang):
-                    gT[a, i] = g0[a]
-                    gT[n_ang + a, i] = g1[a]
-                    gT[2 * n_ang + a, i] = g2[a]
+                chain_tick(n_ang, xa, gsos, gzs, integ, hp, gfo, gT0, gT1, gT2, i)
         # -- kinematics x = M slot(f) (the chunk's ticks at once; the slot folded into m_col)
         _csr_ticks(m_ptr, m_col, m_dat, cT, xT, acc, False, m_t)
         if gravity:

@@ -153,10 +153,11 @@ def first_order_block_py(coef, state, x, y):
 
 
 @njit(cache=True)
-def chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2):
+def chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2, i):
     """One tick of the motion chain over channels 0..n_ch-1 (the body of
     :func:`motion_chain_block`, shared with the core's fused kernel): x (n_ch,) in, overwritten
-    with the band-passed u; o0/o1/o2 (n_ch,) receive Tl Tl u, Hc Tl u, Hc Hc u. States in the
+    with the band-passed u; o0/o1/o2 (n_ch, >i) receive Tl Tl u, Hc Tl u, Hc Hc u in column i
+    (a transposed view of tick-major outputs, or the kernel's channel-major chunk). States in the
     tick-local layout zs (n_sections, 2, n_ch) and fo (5, 2, n_ch) (:func:`states_to_local`), so
     that every loop runs along contiguous channels."""
     gi0 = integ[0]
@@ -206,9 +207,9 @@ def chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2):
         acc = gh0 * w + gh1 * f4x[c] + ah * f4y[c]  # Hc(Hc u)
         f4x[c] = w
         f4y[c] = acc
-        o0[c] = d
-        o1[c] = vel
-        o2[c] = acc
+        o0[c, i] = d
+        o1[c, i] = vel
+        o2[c, i] = acc
 
 
 @njit(cache=True)
@@ -242,19 +243,13 @@ def motion_chain_block(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2)
     zs = np.empty((sos.shape[0], 2, n_ch))
     fo = np.empty((5, 2, n_ch))
     u = np.empty(n_ch)
-    o0 = np.empty(n_ch)
-    o1 = np.empty(n_ch)
-    o2 = np.empty(n_ch)
+    o0, o1, o2 = out0.T, out1.T, out2.T
     states_to_local(sos_state, zs)
     states_to_local(fo_state, fo)
     for t in range(n_ticks):
         for c in range(n_ch):
             u[c] = x[t, c]
-        chain_tick(n_ch, u, sos, zs, integ, hp, fo, o0, o1, o2)
-        for c in range(n_ch):
-            out0[t, c] = o0[c]
-            out1[t, c] = o1[c]
-            out2[t, c] = o2[c]
+        chain_tick(n_ch, u, sos, zs, integ, hp, fo, o0, o1, o2, t)
     states_from_local(zs, sos_state)
     states_from_local(fo, fo_state)
 
