@@ -82,6 +82,16 @@ def _malloc_trim() -> None:
 _TRIM = None
 
 
+def _insert_raw(con: sqlite3.Connection, fields, blob: memoryview) -> None:
+    """Insert a raw window row, its archive written through incremental blob I/O in slices: a BLOB
+    bound as a parameter is copied by SQLite and the copy stays with the cached statement (3.5 MB
+    per window held in the writer's heap until the statement is reused)."""
+    con.execute("INSERT OR REPLACE INTO raw_windows VALUES (?,?,?,?,zeroblob(?))", (*fields, len(blob)))
+    with con.blobopen("raw_windows", "data", int(fields[0])) as b:  # rowid = alarm_seq
+        for a in range(0, len(blob), 1 << 18):
+            b.write(blob[a : a + (1 << 18)])
+
+
 def _connect(path: Path) -> sqlite3.Connection:
     con = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
     con.execute("PRAGMA journal_mode=WAL")
@@ -196,8 +206,7 @@ class Outbox:
                                         " VALUES (?,?,?,?,?,?)", it[1:])
                             self.written += 1
                         elif op == "raw":
-                            con.execute("INSERT OR REPLACE INTO raw_windows VALUES (?,?,?,?,?)",
-                                        (*it[1:5], npz_bytes(it[5])))
+                            _insert_raw(con, it[1:5], npz_bytes(it[5]))
                         elif op == "ack":
                             con.execute("UPDATE records SET acked=1 WHERE seq<=? AND acked=0", (it[1],))
                         elif op == "reserve":
@@ -224,6 +233,10 @@ class Outbox:
                 n_raw = sum(1 for it in items if it[0] == "raw")
                 items = it = None  # free the batch's raw windows now, not when the next record arrives
                 if n_raw:
+                    try:  # the page cache filled by the window's pages (up to 2 MiB), then the freed heap
+                        con.execute("PRAGMA shrink_memory")
+                    except sqlite3.Error:
+                        pass
                     _malloc_trim()  # the compression's buffers, freed, would stay resident in this thread's arena
                     self._raw_done += n_raw
                 for w in waiters:

@@ -23,6 +23,7 @@ from .. import __version__
 from ..canlog import bus_number
 from ..ticks import BlockGrid, TickAssembler, TickBlock, split_at_diagnosis_instants
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
+from .memory import drop_clean_library_pages
 from .outbox import Outbox
 from .processing import Processing
 from .sdnotify import Notifier
@@ -734,6 +735,8 @@ class Daemon:
         log.info("kernels ready in %.2f s", warm)
         gc.collect()
         gc.freeze()  # numba's ~100k start-up objects out of the collector: no 50-ms gen-2 passes on the 1 kHz path
+        # LLVM's code pages (66 MiB) are needed only to compile or load kernels: out of RSS now (shell/memory.py)
+        log.info("%.0f MiB of LLVM code unmapped after warm-up", drop_clean_library_pages() / 2**20)
         self._restore()
         d, z = self.shell.daemon, self.shell.zenoh
         d.state_dir.mkdir(parents=True, exist_ok=True)

@@ -60,3 +60,40 @@ def test_no_whole_copy_of_the_window_is_made():
     # the stored archive itself (~counts.nbytes, it is ZIP_STORED) and slices; a copy would double it
     assert len(blob) >= counts.nbytes
     assert peak < 1.5 * counts.nbytes, peak
+
+
+def _rss_kib():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/smaps"), reason="Linux only")
+def test_llvm_code_pages_leave_rss_and_kernels_still_work():
+    from numba import njit
+
+    from locomon_edge.estimation import RecursiveLeastSquares
+    from locomon_edge.shell.memory import drop_clean_library_pages
+
+    rng = np.random.default_rng(0)
+    X, Y = rng.standard_normal((50, 4)), rng.standard_normal(50)
+    est = RecursiveLeastSquares(4)
+    est.update(X, Y)
+    before_theta = np.array(est.theta)
+    rss0 = _rss_kib()
+    n = drop_clean_library_pages()
+    rss1 = _rss_kib()
+    assert n > 0
+    assert rss1 < rss0 - 10 * 1024, (rss0, rss1)  # LLVM's code is tens of MiB
+    # a loaded kernel runs, and a fresh compile (LLVM's code read back on use) works
+    est2 = RecursiveLeastSquares(4)
+    est2.update(X, Y)
+    assert np.array_equal(est2.theta, before_theta)
+
+    @njit
+    def twice(a):
+        return 2.0 * a.sum()
+
+    assert twice(np.ones(3)) == 6.0
+    assert drop_clean_library_pages("no-such-library-name") == 0
