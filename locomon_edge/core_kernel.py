@@ -20,7 +20,8 @@ staged one to rounding (tested: tests/locomon_edge/test_core_kernel.py). The sta
 (``MonitoringCore(..., fused=False)``) is this kernel's twin; each stage's own kernel has its
 plain-Python twin in its module. Filter states keep the layout of
 :class:`~locomon_edge.dsp.MotionChain`; inside the block they are transposed to (section, k,
-channel) so that the chain (:func:`~locomon_edge.dsp.chain_tick`) vectorises across channels.
+channel) and (value, channel) so that the chain (:func:`~locomon_edge.dsp.chain_tick`) vectorises
+across channels.
 
 Why one call: a jitted call costs about 0.1-0.3 us per array argument and the staged path made
 about 25 calls and 50 numpy operations per block, ~300 us of fixed cost per block in the
@@ -34,7 +35,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .dsp import chain_tick, states_from_local, states_to_local
+from .dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
 from .estimation.rls import rls_update_slice
 
 # ctr layout (int64)
@@ -51,7 +52,7 @@ def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_g
                   n_used: int) -> int:
     """Floats of the kernel's workspace for a block of ``n_ticks`` (``per_tick`` = sum over
     modules of n_params + n_known + 2; ``n_used`` channels through the chain)."""
-    fixed = 2 * n_sec * n_used + 10 * n_used + 2 * n_gsec * n_ang + 10 * n_ang + n_used + n_ang + n_ch
+    fixed = 2 * n_sec * n_used + 6 * n_used + 2 * n_gsec * n_ang + 6 * n_ang + n_used + n_ang + n_ch
     chunk = CHUNK_TICKS * (3 * n_used + n_q + 3 * n_ang + 1)
     return fixed + chunk + n_ticks * (per_tick + n_ch + 1)
 
@@ -185,9 +186,9 @@ def core_block(values, valid, reset, hold, used_ch,
     # -- carve the workspace
     o = 0
     zs, o = _carve3(work, o, n_sec, 2, n_u)  # chain states, tick-local layout
-    fo, o = _carve3(work, o, 5, 2, n_u)
+    fo, o = _carve2(work, o, 6, n_u)
     gzs, o = _carve3(work, o, n_gsec, 2, n_ang)
-    gfo, o = _carve3(work, o, 5, 2, n_ang)
+    gfo, o = _carve2(work, o, 6, n_ang)
     xc, o = _carve1(work, o, n_u)  # a tick's used channels
     xa, o = _carve1(work, o, n_ang)
     f, o = _carve1(work, o, n_ch)  # a tick's held channels
@@ -219,10 +220,10 @@ def core_block(values, valid, reset, hold, used_ch,
         ctr[K_SINCE_RESET] = 0
         ctr[K_STARTED] = 1
     states_to_local(sos_state, zs)
-    states_to_local(fo_state, fo)
+    fo_to_local(fo_state, fo)
     if gravity:
         states_to_local(gsos_state, gzs)
-        states_to_local(gfo_state, gfo)
+        fo_to_local(gfo_state, gfo)
     nbad_block = 0
     for c in range(n_ch):
         f[c] = hold[c]  # f: the held row, carried from tick to tick (hold written back at the end)
@@ -322,10 +323,10 @@ def core_block(values, valid, reset, hold, used_ch,
     for c in range(n_ch):
         hold[c] = f[c]
     states_from_local(zs, sos_state)
-    states_from_local(fo, fo_state)
+    fo_from_local(fo, fo_state)
     if gravity:
         states_from_local(gzs, gsos_state)
-        states_from_local(gfo, gfo_state)
+        fo_from_local(gfo, gfo_state)
     # -- gating per module
     block_clean = nbad_block == 0
     if block_clean:

@@ -158,8 +158,8 @@ def chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2, i):
     :func:`motion_chain_block`, shared with the core's fused kernel): x (n_ch,) in, overwritten
     with the band-passed u; o0/o1/o2 (n_ch, >i) receive Tl Tl u, Hc Tl u, Hc Hc u in column i
     (a transposed view of tick-major outputs, or the kernel's channel-major chunk). States in the
-    tick-local layout zs (n_sections, 2, n_ch) and fo (5, 2, n_ch) (:func:`states_to_local`), so
-    that every loop runs along contiguous channels."""
+    tick-local layouts zs (n_sections, 2, n_ch) (:func:`states_to_local`) and fo (6, n_ch)
+    (:func:`fo_to_local`), so that every loop runs along contiguous channels."""
     gi0 = integ[0]
     gi1 = integ[1]
     ai = integ[2]
@@ -180,33 +180,25 @@ def chain_tick(n_ch, x, sos, zs, integ, hp, fo, o0, o1, o2, i):
             z0[c] = b1 * v - a1 * out + z1[c]
             z1[c] = b2 * v - a2 * out
             x[c] = out
-    f0x = fo[0, 0]
-    f0y = fo[0, 1]
-    f1x = fo[1, 0]
-    f1y = fo[1, 1]
-    f2x = fo[2, 0]
-    f2y = fo[2, 1]
-    f3x = fo[3, 0]
-    f3y = fo[3, 1]
-    f4x = fo[4, 0]
-    f4y = fo[4, 1]
+    u0 = fo[0]  # the five first-order stages' distinct states (fo_to_local)
+    v10 = fo[1]
+    d0 = fo[2]
+    vel0 = fo[3]
+    w0 = fo[4]
+    acc0 = fo[5]
     for c in range(n_ch):
         u = x[c]
-        v1 = gi0 * u + gi1 * f0x[c] + ai * f0y[c]  # Tl(u)
-        f0x[c] = u
-        f0y[c] = v1
-        d = gi0 * v1 + gi1 * f1x[c] + ai * f1y[c]  # Tl(Tl u)
-        f1x[c] = v1
-        f1y[c] = d
-        vel = gh0 * v1 + gh1 * f2x[c] + ah * f2y[c]  # Hc(Tl u)
-        f2x[c] = v1
-        f2y[c] = vel
-        w = gh0 * u + gh1 * f3x[c] + ah * f3y[c]  # Hc(u)
-        f3x[c] = u
-        f3y[c] = w
-        acc = gh0 * w + gh1 * f4x[c] + ah * f4y[c]  # Hc(Hc u)
-        f4x[c] = w
-        f4y[c] = acc
+        v1 = gi0 * u + gi1 * u0[c] + ai * v10[c]  # Tl(u)
+        d = gi0 * v1 + gi1 * v10[c] + ai * d0[c]  # Tl(Tl u)
+        vel = gh0 * v1 + gh1 * v10[c] + ah * vel0[c]  # Hc(Tl u)
+        w = gh0 * u + gh1 * u0[c] + ah * w0[c]  # Hc(u)
+        acc = gh0 * w + gh1 * w0[c] + ah * acc0[c]  # Hc(Hc u)
+        u0[c] = u
+        v10[c] = v1
+        d0[c] = d
+        vel0[c] = vel
+        w0[c] = w
+        acc0[c] = acc
         o0[c, i] = d
         o1[c, i] = vel
         o2[c, i] = acc
@@ -231,6 +223,36 @@ def states_from_local(local, state):
 
 
 @njit(cache=True)
+def fo_to_local(fo_state, local):
+    """fo_state (5, n_ch, 2) -> local (6, n_ch): the chain's five first-order stages hold only six
+    distinct values, (x[n-1], y[n-1]) = Tl(u): (u, v1), Tl(v1): (v1, d), Hc(v1): (v1, vel),
+    Hc(u): (u, w), Hc(w): (w, acc); local rows u, v1, d, vel, w, acc (at n-1)."""
+    for c in range(fo_state.shape[1]):
+        local[0, c] = fo_state[0, c, 0]
+        local[1, c] = fo_state[0, c, 1]
+        local[2, c] = fo_state[1, c, 1]
+        local[3, c] = fo_state[2, c, 1]
+        local[4, c] = fo_state[3, c, 1]
+        local[5, c] = fo_state[4, c, 1]
+
+
+@njit(cache=True)
+def fo_from_local(local, fo_state):
+    """Inverse of :func:`fo_to_local` (the duplicated values written to each stage)."""
+    for c in range(fo_state.shape[1]):
+        fo_state[0, c, 0] = local[0, c]
+        fo_state[0, c, 1] = local[1, c]
+        fo_state[1, c, 0] = local[1, c]
+        fo_state[1, c, 1] = local[2, c]
+        fo_state[2, c, 0] = local[1, c]
+        fo_state[2, c, 1] = local[3, c]
+        fo_state[3, c, 0] = local[0, c]
+        fo_state[3, c, 1] = local[4, c]
+        fo_state[4, c, 0] = local[4, c]
+        fo_state[4, c, 1] = local[5, c]
+
+
+@njit(cache=True)
 def motion_chain_block(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2):
     """Fused motion chain over a block (see module docstring), in place: :func:`chain_tick`
     tick by tick.
@@ -241,17 +263,17 @@ def motion_chain_block(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2)
     """
     n_ticks, n_ch = x.shape
     zs = np.empty((sos.shape[0], 2, n_ch))
-    fo = np.empty((5, 2, n_ch))
+    fo = np.empty((6, n_ch))
     u = np.empty(n_ch)
     o0, o1, o2 = out0.T, out1.T, out2.T
     states_to_local(sos_state, zs)
-    states_to_local(fo_state, fo)
+    fo_to_local(fo_state, fo)
     for t in range(n_ticks):
         for c in range(n_ch):
             u[c] = x[t, c]
         chain_tick(n_ch, u, sos, zs, integ, hp, fo, o0, o1, o2, t)
     states_from_local(zs, sos_state)
-    states_from_local(fo, fo_state)
+    fo_from_local(fo, fo_state)
 
 
 def motion_chain_block_py(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2):
