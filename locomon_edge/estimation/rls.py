@@ -642,9 +642,14 @@ def _chol_equilibrated(J, dvec, shift, sigma_xx, U, piv, min_pivot):
     """Cholesky U^T U = D (J - shift Sigma) D, D = diag(dvec), U upper triangular (stored in the
     upper triangle of U; its strict lower triangle is never touched and stays zero).
 
-    Right-looking (outer-product) form: every step is an axpy over a contiguous row, which
-    vectorises without re-association. Pivots (Schur complements) below min_pivot are
-    clipped (counted in the return value); raw pivots are written to piv."""
+    Right-looking, blocked by four rows: the rows of a block are factored against each other,
+    then every later row gets the block's four updates in one pass over its contiguous row (a
+    quarter of the short inner loops of the unblocked form, which dominate at n ~ 20). Every
+    entry receives the same multiply-adds in the same order as in the unblocked form, so the
+    factor is bit-identical to it (the fused kernel's and the staged pipeline's equality tests
+    are sensitive to rounding on nearly singular modules).
+    Pivots (Schur complements) below min_pivot are clipped (counted in the return value); raw
+    pivots are written to piv."""
     n = J.shape[0]
     clipped = 0
     use_shift = shift != 0.0
@@ -655,21 +660,47 @@ def _chol_equilibrated(J, dvec, shift, sigma_xx, U, piv, min_pivot):
             if use_shift:
                 a -= shift * sigma_xx[i, j]
             U[i, j] = a * di * dvec[j]
-    for k in range(n):
-        p = U[k, k]
-        piv[k] = p
-        if p < min_pivot:
-            p = min_pivot
-            clipped += 1
-        ukk = math.sqrt(p)
-        inv = 1.0 / ukk
-        U[k, k] = ukk
-        for j in range(k + 1, n):
-            U[k, j] *= inv
-        for i in range(k + 1, n):
-            f = U[k, i]
-            for j in range(i, n):
-                U[i, j] -= f * U[k, j]
+    for kb in range(0, n, 4):
+        ke = min(kb + 4, n)
+        for k in range(kb, ke):  # factor the block's rows (each already updated by the earlier blocks)
+            p = U[k, k]
+            piv[k] = p
+            if p < min_pivot:
+                p = min_pivot
+                clipped += 1
+            ukk = math.sqrt(p)
+            inv = 1.0 / ukk
+            U[k, k] = ukk
+            for j in range(k + 1, n):
+                U[k, j] *= inv
+            for i in range(k + 1, ke):
+                f = U[k, i]
+                for j in range(i, n):
+                    U[i, j] -= f * U[k, j]
+        if ke - kb == 4:
+            r0 = U[kb]
+            r1 = U[kb + 1]
+            r2 = U[kb + 2]
+            r3 = U[kb + 3]
+            for i in range(ke, n):  # rank-4 update of the later rows
+                f0 = r0[i]
+                f1 = r1[i]
+                f2 = r2[i]
+                f3 = r3[i]
+                ui = U[i]
+                for j in range(i, n):  # the four updates one after the other, as the unblocked form does
+                    u = ui[j]
+                    u -= f0 * r0[j]
+                    u -= f1 * r1[j]
+                    u -= f2 * r2[j]
+                    u -= f3 * r3[j]
+                    ui[j] = u
+        else:
+            for k in range(kb, ke):
+                for i in range(ke, n):
+                    f = U[k, i]
+                    for j in range(i, n):
+                        U[i, j] -= f * U[k, j]
     return clipped
 
 
