@@ -42,7 +42,7 @@ def drop_clean_library_pages(name: str = "libllvmlite") -> int:
     Safe by construction: only a mapping without write permission and without a single anonymous
     (copy-on-write) page is touched, so every page is an unmodified page of the file; ``madvise
     (MADV_DONTNEED)`` drops this process's reference and a later use reads the page back from the
-    page cache (a minor fault). Returns the bytes of the mappings advised (0 if not Linux)."""
+    page cache (a minor fault). Returns the resident bytes so dropped (0 if not Linux)."""
     import ctypes
     import ctypes.util
 
@@ -59,16 +59,19 @@ def drop_clean_library_pages(name: str = "libllvmlite") -> int:
     for line in text.splitlines():
         parts = line.split()
         if len(parts) >= 5 and "-" in parts[0] and not parts[0].endswith(":"):
-            cur = {"range": parts[0], "perms": parts[1], "path": parts[5] if len(parts) > 5 else "", "anon": None}
+            cur = {"range": parts[0], "perms": parts[1], "path": parts[5] if len(parts) > 5 else "", "anon": None,
+                   "rss": 0}
             maps.append(cur)
         elif cur is not None and parts and parts[0] == "Anonymous:":
             cur["anon"] = int(parts[1])
+        elif cur is not None and parts and parts[0] == "Rss:":
+            cur["rss"] = int(parts[1]) * 1024
     total = 0
     for m in maps:
         if name not in m["path"] or "w" in m["perms"] or m["anon"] != 0:
             continue
         lo, hi = (int(x, 16) for x in m["range"].split("-"))
         if madvise(lo, hi - lo, MADV_DONTNEED) == 0:
-            total += hi - lo
+            total += m["rss"]
     return total
 

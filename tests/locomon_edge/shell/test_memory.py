@@ -84,7 +84,7 @@ def test_llvm_code_pages_leave_rss_and_kernels_still_work():
     rss0 = _rss_kib()
     n = drop_clean_library_pages()
     rss1 = _rss_kib()
-    assert n > 0
+    assert n > 10 * 2**20  # resident bytes dropped: LLVM's code is tens of MiB
     assert rss1 < rss0 - 10 * 1024, (rss0, rss1)  # LLVM's code is tens of MiB
     # a loaded kernel runs, and a fresh compile (LLVM's code read back on use) works
     est2 = RecursiveLeastSquares(4)
