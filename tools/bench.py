@@ -150,6 +150,18 @@ def proc_thread_cpu_s(pid: int) -> dict[int, float]:
     return out
 
 
+def proc_rss_parts_mib(pid: int) -> dict[str, float]:
+    """Resident memory now by kind (VmRSS, RssAnon, RssFile, RssShmem of /proc/<pid>/status) [MiB]:
+    anonymous memory is the process's own; file pages (libraries) are clean and the kernel can drop them."""
+    keys = {"VmRSS:": "rss_now_mib", "RssAnon:": "rss_anon_mib", "RssFile:": "rss_file_mib", "RssShmem:": "rss_shmem_mib"}
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k = line.split(None, 1)[0] if line else ""
+        if k in keys:
+            out[keys[k]] = int(line.split()[1]) / 1024.0
+    return out
+
+
 def proc_hwm_mib(pid: int) -> float:
     """Peak resident set size (VmHWM) from /proc/<pid>/status [MiB]."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -533,6 +545,7 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
                 raise RuntimeError(f"daemon exited early ({proc.returncode}): {proc.stderr.read().decode()[-1500:]}")
             c1, w1, th1 = proc_cpu_s(proc.pid), time.monotonic(), proc_thread_cpu_s(proc.pid)
             out["rss_mib"] = proc_hwm_mib(proc.pid)
+            out.update(proc_rss_parts_mib(proc.pid))
             out["daemon_cpu_pct"] = 100.0 * (c1 - c0) / (w1 - w0)
             # where it goes: the event-loop (main) thread against the outbox writer and Zenoh's threads
             main = th1.get(proc.pid, 0.0) - th0.get(proc.pid, 0.0)
@@ -704,6 +717,11 @@ def details(fig: dict) -> list[str]:
     if "daemon_cpu_pct_main_thread" in fig:
         out.append(f"Live daemon CPU by thread: event-loop (main) thread {fig['daemon_cpu_pct_main_thread']:.1f} %, "
                    f"other threads (outbox writer, Zenoh) {fig['daemon_cpu_pct_other_threads']:.1f} % of a core.")
+    if "rss_anon_mib" in fig:
+        out.append(f"Daemon memory at the end of the run: resident {fig['rss_now_mib']:.0f} MiB, of which anonymous "
+                   f"(its own heap, arrays, numba's compiled code) {fig['rss_anon_mib']:.0f} MiB, file pages (libraries, "
+                   f"clean, droppable by the kernel) {fig['rss_file_mib']:.0f} MiB; peak resident (`rss_mib`) "
+                   f"{fig['rss_mib']:.0f} MiB.")
     if "core_step_only_x_realtime" in fig:
         out.append(f"Core: step only {fig['core_step_only_x_realtime']:.0f}x real time, one estimates() "
                    f"{fig['core_estimates_ms']:.2f} ms; whole chain {fig['core_us_per_sample']:.1f} us a tick in 200-tick "

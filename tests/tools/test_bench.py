@@ -131,3 +131,14 @@ def test_thread_cpu_puts_a_busy_worker_outside_the_main_thread():
         t.join()
     assert t.native_id not in before and after[t.native_id] >= 0.25
     assert after[os.getpid()] - before[os.getpid()] < 0.15  # the main thread only polled
+
+
+def test_rss_parts_add_up_to_the_resident_size():
+    import numpy as np
+
+    a = np.ones(64 * 1024 * 1024 // 8)  # 64 MiB of anonymous memory, touched
+    parts = bench.proc_rss_parts_mib(os.getpid())
+    assert parts["rss_anon_mib"] >= 60.0
+    assert abs(parts["rss_anon_mib"] + parts["rss_file_mib"] + parts.get("rss_shmem_mib", 0.0)
+               - parts["rss_now_mib"]) < 2.0
+    del a
