@@ -274,14 +274,18 @@ def core_block(values, valid, reset, hold, used_ch,
             im = inertia[m]
             qo = tab[m, T_QOUT]
             cm = comp_mod[m]
-            if cm < 0:
+            if cm < 0:  # column by column: each reads one contiguous row of the chunk
+                for j in range(n_p):
+                    q = par_q[p0 + j]
+                    sj = par_scale[p0 + j]
+                    for i in range(m_t):
+                        X[t0 + i, j] = xT[q, i] * sj
                 for i in range(m_t):
-                    t = t0 + i
-                    for j in range(n_p):
-                        X[t, j] = xT[par_q[p0 + j], i] * par_scale[p0 + j]
-                    Y[t] = im * xT[qo, i]
-                    for j in range(n_k):
-                        K[t, j] = xT[kn_q[k0 + j], i]
+                    Y[t0 + i] = im * xT[qo, i]
+                for j in range(n_k):
+                    q = kn_q[k0 + j]
+                    for i in range(m_t):
+                        K[t0 + i, j] = xT[q, i]
             else:
                 nr = 2 * n_p + 2
                 h0 = comp_hist[comp_hoff[m]:comp_hoff[m] + nr]  # t-1
