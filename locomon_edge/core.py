@@ -4,6 +4,8 @@ call exactly this, so live and offline cannot disagree.
     core = MonitoringCore(config)
     core.step(block)             # TickBlock: (n_ticks, n_channels_all) in SI, valid flags, reset
     core.estimates()             # list[ParameterEstimate]: every parameter and combination
+    core.estimate_values()       # their estimates only (ndarray, same order and bits; cheap)
+    core.estimate_keys()         # (bogie, module, name) of each row
     core.state_dict()            # flat {str: numpy array}: np.savez-able checkpoint
     core.load_state_dict(d)      # restore (same config hash, else ValueError)
     core.reset(bogie=None, module=None)   # restart estimators (after a replacement)
