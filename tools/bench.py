@@ -243,31 +243,32 @@ def bench_core(table: Path, quick: bool) -> dict:
     warm = MonitoringCore(cfg)  # compile / load kernels outside the timing
     warm.step(b200[0])
     warm.estimates()
-    best, best_wall = math.inf, math.inf
+    best, best_wall, best_est = math.inf, math.inf, math.inf
     for _ in range(2):
         core = MonitoringCore(cfg)
         t0, w0 = time.process_time(), time.perf_counter()
-        since = 0
+        since, t_est, n_est = 0, 0.0, 0
         for blk in b200:
             core.step(blk)
             since += len(blk)
             if since >= fs:
                 since = 0
+                te = time.process_time()
                 core.estimates()
+                t_est += time.process_time() - te
+                n_est += 1
         best = min(best, time.process_time() - t0)
         best_wall = min(best_wall, time.perf_counter() - w0)
+        best_est = min(best_est, t_est / max(n_est, 1))
     out = {"core_x_realtime": n / fs / best, "core_x_realtime_wall": n / fs / best_wall,
            "core_s_per_paper_case": best * PAPER_CASE_S * fs / n}
-    # step only (no estimate reads) and the cost of one estimates() call
+    # step only (no estimate reads)
     core = MonitoringCore(cfg)
     t0 = time.process_time()
     for blk in b200:
         core.step(blk)
     out["core_step_only_x_realtime"] = n / fs / (time.process_time() - t0)
-    t0 = time.process_time()
-    for _ in range(20):
-        core.estimates()
-    out["core_estimates_ms"] = (time.process_time() - t0) / 20 * 1e3
+    out["core_estimates_ms"] = best_est * 1e3  # one call after a second of steps, as in the timed loop
 
     def chain(blks):
         p = Processing(cfg)
@@ -723,7 +724,7 @@ def details(fig: dict) -> list[str]:
                    f"clean, droppable by the kernel) {fig['rss_file_mib']:.0f} MiB; peak resident (`rss_mib`) "
                    f"{fig['rss_mib']:.0f} MiB.")
     if "core_step_only_x_realtime" in fig:
-        out.append(f"Core: step only {fig['core_step_only_x_realtime']:.0f}x real time, one estimates() "
+        out.append(f"Core: step only {fig['core_step_only_x_realtime']:.0f}x real time, one estimates() after a second of steps "
                    f"{fig['core_estimates_ms']:.2f} ms; whole chain {fig['core_us_per_sample']:.1f} us a tick in 200-tick "
                    f"blocks, of which diagnosis {fig.get('core_us_per_sample_of_which_diagnosis', float('nan')):.1f}; "
                    f"{fig['core_us_per_sample_10tick_blocks']:.1f} us a tick in 10-tick blocks.")
