@@ -367,7 +367,7 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
     ``arr0 + arr_per_s * timestamp``), then :func:`_assemble`; the emitted ticks are cut into
     blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. Returns (good frames,
     good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``, the first
-    block's reset flag, and fresh copies of the written ticks' index, values, valid, status: the
+    block's reset flag, the head index (-1: none yet), and fresh copies of the written ticks' index, values, valid, status: the
     blocks' arrays, made here because each numpy call costs ~20 us on a CPU whose caches went
     cold during the 10 ms between slices)."""
     n = ts.shape[0]
@@ -414,8 +414,9 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
                          out_idx, out_values, out_valid, out_status, out_reset)
     nblk = _cut_blocks(out_idx, out_reset, m, cuts)
     first_reset = m > 0 and out_reset[0]
-    return (g, k, m, nblk, other, first_reset, out_idx[:m].copy(), out_values[:m].copy(), out_valid[:m].copy(),
-            out_status[:m].copy())
+    head = istate[_HEAD] if istate[_HAVE_HEAD] != 0 else np.int64(-1)
+    return (g, k, m, nblk, other, first_reset, head, out_idx[:m].copy(), out_values[:m].copy(),
+            out_valid[:m].copy(), out_status[:m].copy())
 
 
 @njit(cache=True)
@@ -568,6 +569,7 @@ class TickAssembler:
         )
         self._cuts = np.zeros(cap + 1, np.int64)
         self._push_state = None  # the kernel's state arguments, built at the first push
+        self.pushed_head: int | None = None  # head_index after the last push (from the kernel)
 
     def _state_args(self) -> tuple:
         sc = self._scratch
@@ -670,7 +672,8 @@ class TickAssembler:
         else:
             exp, exp_scalar = self._no_exp, int(expected_bogie)
         a0, ak = (0.0, 0.0) if arrival is None else arrival
-        g, k, m, nblk, other, reset0, idx, vals, valid, status = self._call_push(batch, exp, exp_scalar, a0, ak)
+        g, k, m, nblk, other, reset0, head, idx, vals, valid, status = self._call_push(batch, exp, exp_scalar, a0, ak)
+        self.pushed_head = None if head < 0 else head
         if other:
             ch = np.asarray(batch.channel, np.int64)
             outside = (ch < -1) | (ch >= N_BUS_COUNTS - 1)
@@ -689,6 +692,7 @@ class TickAssembler:
             sc = self._scratch
             blocks += self._run(sc[1][k:g], sc[3][k:g], sc[6][k:g], sc[5][k:g], sc[4][k:g], sc[8][k:g], sc[7][k:g],
                                 False)
+            self.pushed_head = self.head_index
         return blocks
 
     def _call_push(self, batch, exp, exp_scalar, a0, ak):

@@ -405,7 +405,7 @@ class Daemon:
         try:
             asm = self.assembler
             blocks = asm.push(batch, expected_bogie, arrival)
-            head = asm.head_index
+            head = asm.pushed_head if len(batch) else asm.head_index
             if head is not None:
                 if self._index_floor is not None:
                     self._choose_index_offset(head)
@@ -417,14 +417,13 @@ class Daemon:
             blocks = self.grid.push(blocks)
             if blocks:
                 proc, lat, lat_last = self.processing, self._latencies, self._latencies_last
-                for blk in self._at_diagnosis_instants(blocks):
+                for blk, first, last in self._at_diagnosis_instants(blocks):
                     if blk.reset:
                         self._utc_anchor = (head, float(batch.timestamp.max()))
                     proc.step(blk)
                     self.raw.add(blk)
                     now = time.monotonic()
-                    idx = blk.sample_index
-                    a, a_last = asm.arrival_span(int(idx[0]), int(idx[-1]))
+                    a, a_last = asm.arrival_span(first, last)
                     if a < now + 1.0:  # inf: no frame in the block (bridged only)
                         lat.append(now - a)
                         if a_last < now + 1.0:
@@ -448,16 +447,18 @@ class Daemon:
         """Blocks cut at the diagnosis instants, so that a block merged from several grid cells
         (a backlog, a max-speed replay) is diagnosed at the same samples as live frames are. A
         block that cannot hold an instant before its last tick (instant m lies in
-        [m * interval, m * interval + grid - 1]) is passed as it is."""
+        [m * interval, m * interval + grid - 1]) is passed as it is. Yields (block, first index,
+        last index)."""
         iv, gr = self.processing.interval, self.grid.ticks
         out = []
         for blk in blocks:
             idx = blk.sample_index
             first, last = int(idx[0]), int(idx[-1])
             if iv <= 0 or (last - 1) // iv < -(-(first - gr + 1) // iv):
-                out.append(blk)
+                out.append((blk, first, last))
             else:
-                out.extend(split_at_diagnosis_instants(blk, iv, gr))
+                out.extend((b, int(b.sample_index[0]), int(b.sample_index[-1]))
+                           for b in split_at_diagnosis_instants(blk, iv, gr))
         return out
 
     def _diagnose(self) -> None:
@@ -789,7 +790,7 @@ class Daemon:
                 tail = self.assembler.flush()
                 if self._resume_after is not None or self._index_offset:
                     tail = self._continue_index(tail)
-                for blk in self._at_diagnosis_instants(self.grid.push(tail) + self.grid.flush()):
+                for blk, _, _ in self._at_diagnosis_instants(self.grid.push(tail) + self.grid.flush()):
                     self.processing.step(blk)
                     self.raw.add(blk)
                     if self.processing.due():
