@@ -41,7 +41,8 @@ import numpy as np
 from . import core_kernel as ck
 from .daemon_settings import short_gap_s
 from .dsp import MotionChain
-from .estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
+from .estimation.rls import (CFG_LEN, F_P_OK, F_WHITE, N_USED, S_MAT, S_N, S_OFF, S_VEC, S_WANT, RecursiveLeastSquares,
+                             TrackingRLS, packed_layout, rls_solve_many)
 from .identifiability import ModuleIdentifiability, analyse_module, resolution
 from .kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos, relative_row
 from .modules import (ModuleSpec, bearing_compliance_terms, element_direction, frame_side, module_lever, output_weights,
@@ -303,6 +304,8 @@ class MonitoringCore:
                              if source == "channels" else None)
         if self.fused:
             self._build_fused(rls_offsets)
+        # estimates() solves every plain estimator in one call (rls_solve_many); tracking ones per module
+        self._packed = self._build_packed(rls_offsets) if not es.tracking else None
 
     # ------------------------------------------------------------------------------------
     def _build_fused(self, rls_offsets) -> None:
@@ -757,6 +760,12 @@ class MonitoringCore:
     def estimate_values(self) -> np.ndarray:
         """The ``estimate`` of every row of :meth:`estimates` (same order, same values to the bit)
         without the uncertainties and records: what a history of the estimates needs."""
+        if self._packed is not None:
+            return self._estimate_values_packed()
+        return self._estimate_values_per_module()
+
+    def _estimate_values_per_module(self) -> np.ndarray:
+        """:meth:`estimate_values` module by module (the reference twin of the packed path)."""
         parts = []
         for m, (theta, _, _) in zip(self.modules, self._solutions(with_cov=False)):
             parts.append(theta)
@@ -770,9 +779,17 @@ class MonitoringCore:
 
         Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
         solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
-        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. The parameters' rows
-        elementwise over all modules at once, the combinations' quadratic forms in one kernel call
-        a module (:func:`~locomon_edge.core_kernel.combination_stats`)."""
+        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. Plain estimators are
+        solved in one call (:meth:`_solve_packed`), the records built from flat lists; tracking
+        estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
+        if self._packed is not None:
+            return self._estimates_packed()
+        return self._estimates_per_module()
+
+    def _estimates_per_module(self) -> list[ParameterEstimate]:
+        """:meth:`estimates` module by module through the estimators' lazy properties: the
+        parameters' rows elementwise over all modules at once, the combinations' quadratic forms
+        in one kernel call a module (:func:`~locomon_edge.core_kernel.combination_stats`)."""
         sols = self._solutions()
         si = self.sample_index
         mods = self.modules
@@ -814,6 +831,170 @@ class MonitoringCore:
                     e = ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": bool(used and ident and r < 0.5),
                                              "sample_index": si, "frozen": frozen})
                 out.append(e)
+        return out
+
+    # -- estimates of all plain estimators in one call -----------------------------------------
+    def _build_packed(self, rls_offsets) -> dict:
+        """Tables of :func:`~locomon_edge.estimation.rls.rls_solve_many` and of the records,
+        built once. Outputs: theta (module order, one flat vector), P / mid / cov (n x n each,
+        modules of one size next to each other so that each size's sandwich P mid P is one
+        stacked matrix product, which keeps the bits of the per-module ``P @ mid @ P``)."""
+        mods = self.modules
+        n_mod = len(mods)
+        sizes = [len(m.spec.parameters) for m in mods]
+        order = sorted(range(n_mod), key=lambda i: (sorted(dict.fromkeys(sizes)).index(sizes[i]), i))
+        mat_off = np.zeros(n_mod, np.int64)
+        groups = []
+        o = 0
+        for n in sorted(dict.fromkeys(sizes)):
+            members = [i for i in order if sizes[i] == n]
+            for i in members:
+                mat_off[i] = o + (members.index(i)) * n * n
+            groups.append((o, n, np.array(members, np.int64)))
+            o += len(members) * n * n
+        vec_off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        tab = np.zeros((n_mod, 5), np.int64)
+        tab[:, S_OFF] = rls_offsets
+        tab[:, S_N] = sizes
+        tab[:, S_VEC] = vec_off
+        tab[:, S_MAT] = mat_off
+        tab_values = tab.copy()
+        tab[:, S_WANT] = 2
+        tab_values[:, S_WANT] = [1 if m.spec.known else 0 for m in mods]
+        theta = np.zeros(int(sum(sizes)))
+        p_out, mid_out, cov_out = np.zeros(o), np.zeros(o), np.zeros(o)
+        pk = {"tab": tab, "tab_values": tab_values, "flags": np.zeros((n_mod, 3), np.int64),
+              "theta": theta, "p": p_out, "mid": mid_out, "cov": cov_out}
+        pk["theta_v"] = [theta[vec_off[i]:vec_off[i] + sizes[i]] for i in range(n_mod)]
+        pk["p_v"] = [p_out[mat_off[i]:mat_off[i] + sizes[i] ** 2].reshape(sizes[i], sizes[i]) for i in range(n_mod)]
+        pk["cov_v"] = [cov_out[mat_off[i]:mat_off[i] + sizes[i] ** 2].reshape(sizes[i], sizes[i]) for i in range(n_mod)]
+        pk["groups"] = [(members, p_out[a:a + members.size * n * n].reshape(members.size, n, n),
+                         mid_out[a:a + members.size * n * n].reshape(members.size, n, n),
+                         cov_out[a:a + members.size * n * n].reshape(members.size, n, n)) for a, n, members in groups]
+        pk["diag"] = np.concatenate([mat_off[i] + np.arange(sizes[i]) * (sizes[i] + 1) for i in range(n_mod)])
+        sc = np.concatenate([m.scale for m in mods])
+        pk["sc"] = sc
+        pk["d0"] = (sc * np.concatenate([m.rls.p0 for m in mods])) * sc
+        pk["n_used"] = np.array([o_ + CFG_LEN + N_USED for o_ in rls_offsets], np.int64)  # stats[N_USED]
+        pk["known"] = [(i, m, self._known_sources(m)) for i, m in enumerate(mods) if m.spec.known]
+        # rows: every module's parameters, then its combinations (estimate_keys order)
+        rows_per_mod, par_rows, combos, templates, idents = [], [], [], [], []
+        r = 0
+        for i, m in enumerate(mods):
+            W, wrows, tmpl, idn = self._estimate_layout(m)
+            n = sizes[i]
+            par_rows.extend(range(r, r + n))
+            if wrows:
+                combos.append((i, vec_off[i], n, W, wrows, np.arange(r + n, r + n + len(wrows)),
+                               np.empty(len(wrows)), np.empty(len(wrows))))
+            rows_per_mod.append(len(tmpl))
+            templates.extend(tmpl)
+            idents.extend(idn)
+            r += len(tmpl)
+        pk["rows_per_mod"] = np.array(rows_per_mod, np.int64)
+        pk["par_rows"] = np.array(par_rows, np.int64)
+        pk["combos"] = combos
+        pk["templates"] = templates
+        pk["ident_rows"] = np.array(idents, bool)
+        pk["row_buf"] = np.empty((3, r))
+        return pk
+
+    def _solve_packed(self, with_cov: bool = True) -> None:
+        """Every estimator's solution into the packed outputs (see :meth:`_build_packed`), the
+        same bits as :meth:`_solutions`: the stale estimators solved in their state (the lazy
+        properties' kernels, flags kept in sync), each size's sandwich one stacked product, then
+        the known-term corrections theta' -= c P' r', cov' += var_c g g^T (sources read before any
+        correction, as the per-module path reads them)."""
+        pk = self._packed
+        mods = self.modules
+        flags = pk["flags"]
+        rlss = [m.rls for m in mods]
+        flags[:, :2] = [(r._theta_valid, r._p_valid) for r in rlss]
+        rls_solve_many(self._rls_flat, pk["tab"] if with_cov else pk["tab_values"], flags, pk["theta"], pk["p"],
+                       pk["mid"], pk["cov"])
+        for r, ok in zip(rlss, flags[:, F_P_OK].tolist()):
+            r._theta_valid = True
+            r._p_valid = bool(ok)
+        if with_cov:
+            white = flags[:, F_WHITE]
+            for members, Pg, Mg, Cg in pk["groups"]:
+                w = white[members]
+                if not w.any():
+                    np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
+                elif not w.all():
+                    keep = w == 0
+                    Cg[keep] = np.matmul(np.matmul(Pg, Mg), Pg)[keep]
+        if not pk["known"]:
+            return
+        theta_v, cov_v = pk["theta_v"], pk["cov_v"]
+        terms = []
+        for i, m, srcs in pk["known"]:
+            for k, (src, j, c_ref) in enumerate(srcs):
+                if src is None:
+                    c, var_c = c_ref, 0.0
+                else:
+                    c = float(theta_v[src][j] * mods[src].scale[j])
+                    var_c = float(cov_v[src][j, j] * mods[src].scale[j] ** 2) if with_cov else 0.0
+                terms.append((i, m, k, c, var_c))
+        for i, m, k, c, var_c in terms:
+            g = m.rls._P @ m.known_acc[k]
+            theta_v[i] -= c * g
+            if with_cov:
+                cov_v[i] += var_c * np.outer(g, g)
+
+    def _estimate_values_packed(self) -> np.ndarray:
+        self._solve_packed(with_cov=False)
+        pk = self._packed
+        vals = pk["theta"] * pk["sc"]
+        if not pk["combos"]:
+            return vals
+        out = np.empty(pk["row_buf"].shape[1])
+        out[pk["par_rows"]] = vals
+        for _, a, n, _, wrows, rows, _, _ in pk["combos"]:
+            theta = vals[a:a + n]
+            out[rows] = [float(w @ theta) for w in wrows]
+        return out
+
+    def _estimates_packed(self) -> list[ParameterEstimate]:
+        self._solve_packed()
+        pk = self._packed
+        sc, d0, pr = pk["sc"], pk["d0"], pk["par_rows"]
+        vals = pk["theta"] * sc
+        buf = pk["row_buf"]
+        v_rows, s_rows, r_rows = buf[0], buf[1], buf[2]
+        v_rows[pr] = vals
+        s_rows[pr] = np.sqrt(np.maximum((pk["cov"][pk["diag"]] * sc) * sc, 0.0))
+        r_rows[pr] = np.sqrt(np.maximum((pk["p"][pk["diag"]] * sc) * sc, 0.0) / d0)
+        p_v, cov_v, mods = pk["p_v"], pk["cov_v"], self.modules
+        for i, a, n, W, wrows, rows, sd, rs in pk["combos"]:
+            theta = vals[a:a + n]
+            v_rows[rows] = [float(w @ theta) for w in wrows]  # as estimate_values
+            ck.combination_stats(W, cov_v[i], p_v[i], mods[i].scale, d0[a:a + n], sd, rs)
+            s_rows[rows] = sd
+            r_rows[rows] = rs
+        used = self._rls_flat[pk["n_used"]] >= self.min_used_ticks
+        per = pk["rows_per_mod"]
+        settled = (np.repeat(used, per) & pk["ident_rows"] & (r_rows < 0.5)).tolist()
+        frozen = np.repeat(np.array([bool(m.frozen) for m in mods]), per).tolist()
+        si = self.sample_index
+        out = []
+        if _FAST_RECORDS:
+            new = object.__new__
+            append = out.append
+            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows.tolist(), s_rows.tolist(), settled, frozen):
+                e = new(ParameterEstimate)
+                d = e.__dict__
+                d.update(tmpl)
+                d["estimate"] = v
+                d["std"] = sd
+                d["settled"] = st
+                d["sample_index"] = si
+                d["frozen"] = fr
+                append(e)
+        else:
+            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows.tolist(), s_rows.tolist(), settled, frozen):
+                out.append(ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": st, "sample_index": si,
+                                                "frozen": fr}))
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:

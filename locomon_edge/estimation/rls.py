@@ -89,6 +89,7 @@ __all__ = [
     "rls_finish",
     "rls_solve",
     "rls_covariance",
+    "rls_solve_many",
     "RecursiveLeastSquares",
     "TrackingRLS",
 ]
@@ -841,6 +842,83 @@ def rls_update_slice(X, Y, w, cw, flat, offset, mode):
     mats = flat[o_mats:o_tbuf].reshape((MAT_ROWS, n, n))
     tbuf = flat[o_tbuf:o_tbuf + (npad + TBUF_ROWS_EXTRA) * TBUF_LD].reshape((npad + TBUF_ROWS_EXTRA, TBUF_LD))
     return _update_impl(X, Y, w, cfg, vecs, mats, stats, cw, tbuf, mode)
+
+
+# solve_many flags columns (int64, one row per estimator)
+F_THETA_OK, F_P_OK, F_WHITE = 0, 1, 2
+# solve_many table columns (int64, one row per estimator)
+S_OFF, S_N, S_VEC, S_MAT, S_WANT = range(5)
+
+
+@njit(cache=True)
+def rls_solve_many(flat, tab, flags, theta_out, p_out, mid_out, cov_out):
+    """Read several estimators kept in one array (as :func:`rls_update_slice`) in one call: what
+    ``RecursiveLeastSquares.theta``, ``.P`` and the parts of ``.covariance()`` give, to the bit.
+
+    tab (n_est, 5) int64 per estimator: S_OFF its packed state's offset in flat, S_N n, S_VEC
+    its offset in theta_out, S_MAT its offset in p_out / mid_out / cov_out (n*n each, C order),
+    S_WANT 0 theta, 1 and P, 2 and the sandwich's parts. flags (n_est, 3) int64 in/out:
+    F_THETA_OK / F_P_OK the estimator's ``_theta_valid`` / ``_p_valid`` (stale parts are solved
+    in its state exactly as the lazy properties do: :func:`rls_finish`, :func:`rls_covariance`;
+    set to 1 when done), F_WHITE out. Writes theta_out = theta, p_out = P and, for S_WANT 2,
+    with sigma^2 = :meth:`RecursiveLeastSquares.residual_variance` (0 if not finite): before two
+    batches F_WHITE = 1 and cov_out = sigma^2 P (the covariance); else F_WHITE = 0 and mid_out =
+    (W2 / OM_NORM) Omega + diag(sigma^2 c0 / p0) (the covariance is then P mid P, left to the
+    caller's matrix product, which keeps the bits of ``P @ mid @ P``)."""
+    for i in range(tab.shape[0]):
+        offset = tab[i, S_OFF]
+        n = tab[i, S_N]
+        want = tab[i, S_WANT]
+        o_stats = offset + CFG_LEN
+        o_vecs = o_stats + STATS_LEN
+        o_mats = o_vecs + VEC_ROWS * n
+        o_tbuf = o_mats + MAT_ROWS * n * n
+        cfg = flat[offset:o_stats]
+        stats = flat[o_stats:o_vecs]
+        vecs = flat[o_vecs:o_mats].reshape((VEC_ROWS, n))
+        mats = flat[o_mats:o_tbuf].reshape((MAT_ROWS, n, n))
+        if flags[i, F_THETA_OK] == 0:
+            rls_finish(cfg, vecs, mats, stats, False)
+            flags[i, F_THETA_OK] = 1
+        theta = vecs[V_THETA]
+        v = tab[i, S_VEC]
+        for r in range(n):
+            theta_out[v + r] = theta[r]
+        if want == 0:
+            continue
+        if flags[i, F_P_OK] == 0:
+            rls_covariance(mats[M_L], vecs[V_DVEC], mats[M_P], mats[M_WORK])
+            flags[i, F_P_OK] = 1
+        P = mats[M_P]
+        mo = tab[i, S_MAT]
+        for r in range(n):
+            for q in range(n):
+                p_out[mo + r * n + q] = P[r, q]
+        if want == 1:
+            continue
+        if stats[W_ACC] > 0:
+            s2 = stats[E2_ACC] / stats[W_ACC]
+        elif stats[B_W] > 0:
+            s2 = stats[B_E2] / stats[B_W]
+        else:
+            s2 = np.nan
+        if not math.isfinite(s2):
+            s2 = 0.0
+        if stats[N_BATCHES] < 2 or stats[OM_NORM] <= 0:
+            flags[i, F_WHITE] = 1
+            for r in range(n):
+                for q in range(n):
+                    cov_out[mo + r * n + q] = s2 * P[r, q]
+                    mid_out[mo + r * n + q] = 0.0
+        else:
+            flags[i, F_WHITE] = 0
+            a = stats[W2] / stats[OM_NORM]
+            f = s2 * stats[PRIOR_W]
+            prior_info = vecs[V_PRIOR_INFO]
+            omega = mats[M_OMEGA]
+            for r in range(n):
+                for q in range(n):
+                    mid_out[mo + r * n + q] = a * omega[r, q] + ((f * prior_info[r]) if r == q else 0.0)
 
 
 # --------------------------------------------------------------------------------------

@@ -251,3 +251,42 @@ def test_estimate_values_are_the_estimates_values_to_the_bit(cfg, channels, fuse
             checked += 1
     assert checked >= 3 and any(m.known_acc.any() for m in core.modules)
     assert len(set(np.round(values, 6))) > len(keys) // 2  # not all at a trivial value
+
+
+def _record_bits(est):
+    return [(e.bogie, e.module, e.name, e.quantity, e.elements, np.float64(e.estimate).tobytes(),
+             np.float64(e.std).tobytes(), e.reference, e.unit, e.identifiable, e.settled, e.sample_index, e.frozen)
+            for e in est]
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_packed_estimates_equal_the_per_module_path_to_the_bit(cfg, channels, fused):
+    """estimates() / estimate_values() (every estimator solved in one call) give the records and
+    values of the module-by-module path (each estimator's lazy properties) to the bit: at the
+    prior, before and after two batches, with lost frames, after a module's reset and after a
+    checkpoint is restored, on twin cores fed the same blocks."""
+    n = channels.shape[0]
+    valid = np.ones((n, 2), bool)
+    valid[2100:2400, 1] = False  # bus B lost for 0.3 s: its modules freeze, then settle again
+    a, b = MonitoringCore(cfg, fused=fused), MonitoringCore(cfg, fused=fused)
+    assert a._packed is not None
+    assert _record_bits(a.estimates()) == _record_bits(b._estimates_per_module())
+    settled = frozen = 0
+    for i, blk in enumerate(blocks(channels, 300, valid)):
+        a.step(blk)
+        b.step(blk)
+        if i == 12:
+            a.reset("A", "yaw")
+            b.reset("A", "yaw")
+        if i == 18:
+            a.load_state_dict(a.state_dict())
+            b.load_state_dict(b.state_dict())
+        if i % 2:
+            assert a.estimate_values().tobytes() == b._estimate_values_per_module().tobytes()
+        ea, eb = a.estimates(), b._estimates_per_module()
+        assert _record_bits(ea) == _record_bits(eb)
+        settled += sum(e.settled for e in ea)
+        frozen += sum(e.frozen for e in ea)
+    assert settled and frozen  # both branches of each flag were compared
+    assert any(m.known_acc.any() for m in a.modules)
+    assert a.estimate_values().tobytes() == np.array([e.estimate for e in eb]).tobytes()

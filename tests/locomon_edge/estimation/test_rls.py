@@ -294,3 +294,78 @@ def test_an_estimator_in_a_callers_buffer_equals_one_with_its_own():
     assert flat[0] == 7.0 and flat[-1] == 7.0  # nothing outside the slice is touched
     with pytest.raises(ValueError, match="buffer"):
         RecursiveLeastSquares(5, buffer=np.zeros(10))
+
+
+def test_solve_many_equals_each_estimators_lazy_properties_to_the_bit():
+    """rls_solve_many on estimators kept in one array gives exactly .theta, .P and the parts of
+    .covariance() (white before two batches, the sandwich's middle after), solving only what is
+    stale (a reset estimator keeps theta0 and diag(p0) as they are), bias-compensated too."""
+    from locomon_edge.estimation.rls import (F_P_OK, F_THETA_OK, F_WHITE, S_MAT, S_N, S_OFF, S_VEC, S_WANT,
+                                             packed_layout, rls_solve_many)
+
+    rng = np.random.default_rng(5)
+    sizes = (5, 2, 8, 5)
+    offs = np.concatenate([[0], np.cumsum([packed_layout(n)[-1] for n in sizes])])
+    flat = np.zeros(offs[-1])
+
+    def make(flat):
+        ests = []
+        for k, n in enumerate(sizes):
+            e = RecursiveLeastSquares(n, 0.9995 if k == 1 else 1.0, theta0=rng.normal(size=n), p0=rng.uniform(0.5, 3.0, n),
+                                      batch_ticks=150, buffer=flat[offs[k]:offs[k + 1]])
+            if k == 2:
+                s = rng.normal(size=(n, n)) * 1e-3
+                e.set_noise_covariance(s @ s.T, rng.normal(size=n) * 1e-4)
+                e.bias_compensation = True
+            ests.append(e)
+        return ests
+
+    state = rng.bit_generator.state
+    a = make(flat)
+    rng.bit_generator.state = state
+    b = make(np.zeros(offs[-1]))  # the twin: read through the lazy properties
+    n_mat = sum(n * n for n in sizes)
+    tab = np.zeros((len(sizes), 5), np.int64)
+    tab[:, S_OFF], tab[:, S_N] = offs[:-1], sizes
+    tab[:, S_VEC] = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    tab[:, S_MAT] = n_mat - np.cumsum([n * n for n in sizes])  # any placement: here backwards
+    whites = set()
+    for step in range(9):
+        for k, (ea, eb) in enumerate(zip(a, b)):
+            if step == 6 and k == 3:  # one restarted estimator: its prior is read as it is
+                ea.reset()
+                eb.reset()
+                continue
+            if (step + k) % 4 == 3:
+                continue  # not updated: already solved
+            n = sizes[k]
+            X, Y = rng.normal(size=(120, n)), rng.normal(size=120)
+            ea.update(X, Y)
+            eb.update(X, Y)
+        for want in (0, 1, 2):
+            flags = np.array([(e._theta_valid, e._p_valid, 7) for e in a], np.int64)
+            tab[:, S_WANT] = want
+            theta, p, mid, cov = np.zeros(sum(sizes)), np.zeros(n_mat), np.zeros(n_mat), np.zeros(n_mat)
+            rls_solve_many(flat, tab, flags, theta, p, mid, cov)
+            assert flags[:, F_THETA_OK].all() and (flags[:, F_P_OK].all() or want == 0)
+            for k, (ea, eb) in enumerate(zip(a, b)):
+                n, v, mo = sizes[k], tab[k, S_VEC], tab[k, S_MAT]
+                ea._theta_valid = True
+                ea._p_valid = bool(flags[k, F_P_OK])
+                assert theta[v:v + n].tobytes() == eb.theta.tobytes()
+                if want == 0:
+                    continue
+                P = p[mo:mo + n * n].reshape(n, n)
+                assert P.tobytes() == eb.P.tobytes()
+                if want == 2:
+                    ref = eb.covariance()
+                    if flags[k, F_WHITE]:
+                        got = cov[mo:mo + n * n].reshape(n, n)
+                    else:
+                        got = P @ mid[mo:mo + n * n].reshape(n, n) @ P
+                    whites.add(int(flags[k, F_WHITE]))
+                    assert got.tobytes() == ref.tobytes()
+            # the state it solved in place is the lazy properties' state
+            assert all(ea.theta.tobytes() == eb.theta.tobytes() and ea.P.tobytes() == eb.P.tobytes() for ea, eb in zip(a, b))
+    assert whites == {0, 1}
+    assert a[2].compensation_factor > 0 and a[3].n_updates > 0
