@@ -107,6 +107,39 @@ def _ring_add(values, index, sample_index, block_values):
             values[s, j] = block_values[r, j]
 
 
+@njit(cache=True)
+def _ring_window(values, index, scale, first, last):
+    """(indices, int16 counts) of the samples first..last held in the ring: counts =
+    clip(rint(value / scale), -32767, 32767), -32768 where the value is not finite."""
+    n = values.shape[0]
+    nc = values.shape[1]
+    k = 0
+    for i in range(first, last + 1):
+        if index[i % n] == i:
+            k += 1
+    idx = np.empty(k, np.int64)
+    counts = np.empty((k, nc), np.int16)
+    r = 0
+    for i in range(first, last + 1):
+        s = i % n
+        if index[s] != i:
+            continue
+        idx[r] = i
+        for j in range(nc):
+            v = np.float64(values[s, j]) / scale[j]
+            if np.isfinite(v):
+                c = np.rint(v)
+                if c > 32767.0:
+                    c = 32767.0
+                elif c < -32767.0:
+                    c = -32767.0
+                counts[r, j] = np.int16(c)
+            else:
+                counts[r, j] = -32768
+        r += 1
+    return idx, counts
+
+
 class RawRing:
     """The last ``ticks`` samples of every channel by sample index, for alarm raw windows.
 
@@ -148,7 +181,15 @@ class RawRing:
             self.index[slots] = idx
 
     def window(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """(sample_index, int16 counts) of the samples of [first, last] still in the ring."""
+        """(sample_index, int16 counts) of the samples of [first, last] still in the ring: one
+        kernel pass (the chunked numpy form, :meth:`window_numpy`, held the event loop ~25 ms for a
+        30-s window: a latency spike at every alarm capture)."""
+        if last < first:
+            return np.zeros(0, np.int64), np.empty((0, self.values.shape[1]), np.int16)
+        return _ring_window(self.values, self.index, self.scale, int(first), int(last))
+
+    def window_numpy(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
+        """The plain-numpy twin of :meth:`window`."""
         want = np.arange(first, last + 1)
         slots = want % self.n
         ok = self.index[slots] == want
@@ -225,7 +266,9 @@ class Daemon:
         probe.step(block)
         probe.estimates()
         probe.diagnose()
-        RawRing(self.n_channels, 8).add(block)  # its kernel
+        ring = RawRing(self.n_channels, 8, self._scale)  # its kernels
+        ring.add(block)
+        ring.window(0, 3)
         return time.perf_counter() - t0
 
     def _restore(self) -> None:

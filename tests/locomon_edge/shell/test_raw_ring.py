@@ -77,3 +77,31 @@ def test_ring_kernel_matches_its_numpy_twin():
     for idx in blocks:  # the plain-Python twin of the kernel itself
         _ring_add.py_func(c.values, c.index, idx.astype(np.int64), values[idx])
     np.testing.assert_array_equal(c.values, a.values)
+
+
+def test_window_kernel_matches_its_numpy_twin():
+    """RawRing.window (one kernel pass) = window_numpy (chunked numpy): partly overwritten and
+    missing samples, NaN/inf, values beyond the int16 range, halves rounded to even."""
+    from locomon_edge.shell.runtime import _ring_window
+
+    rng = np.random.default_rng(9)
+    scale = np.array([0.01, 0.003, 0.02, 0.5])
+    ring = RawRing(4, 500, scale)
+    counts = rng.integers(-40000, 40000, size=(1300, 4)).astype(np.float64)
+    counts[::7, 1] += 0.5  # exact halves
+    values = counts * scale
+    values[rng.random((1300, 4)) < 0.03] = np.nan
+    values[5, 2] = np.inf
+    for a in list(range(0, 600, 10)) + list(range(700, 1300, 10)):  # 600..699 never arrive
+        idx = np.arange(a, a + 10, dtype=np.int64)
+        ring.add(TickBlock(idx, values[a : a + 10], np.ones((10, 2), bool), np.zeros((10, 2), np.uint8), False))
+    for first, last in ((750, 1299), (0, 1299), (1200, 1210), (1250, 1400), (10, 5)):
+        i1, c1 = ring.window(first, last)
+        i2, c2 = ring.window_numpy(first, last)
+        np.testing.assert_array_equal(i1, i2)
+        np.testing.assert_array_equal(c1, c2)
+        assert c1.dtype == np.int16 and i1.dtype == np.int64
+        i3, c3 = _ring_window.py_func(ring.values, ring.index, ring.scale, first, last) if last >= first else (i2, c2)
+        np.testing.assert_array_equal(c3, c1)
+    i, c = ring.window(800, 1299)
+    assert len(i) == 500 and (c == 32767).any() and (c == -32767).any() and (c == -32768).any()
