@@ -34,6 +34,7 @@ the model's own error, because both paths see the same filter H.
 from __future__ import annotations
 
 import dataclasses
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,7 @@ _ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(ParameterEstimate))
 # estimates() builds ~90 records a call; a frozen dataclass's __init__ sets each field through
 # object.__setattr__ (~1.7 us a record). A plain record (no __slots__, no __post_init__) is
 # equally made by filling its __dict__, as copy and pickle do (tested equal to the constructor's).
+_VALID_FLAGS = operator.attrgetter("_theta_valid", "_p_valid")  # an estimator's lazy-solve flags
 _FAST_RECORDS = not hasattr(ParameterEstimate, "__slots__") and not hasattr(ParameterEstimate, "__post_init__")
 
 
@@ -875,8 +877,12 @@ class MonitoringCore:
         sc = np.concatenate([m.scale for m in mods])
         pk["sc"] = sc
         pk["d0"] = (sc * np.concatenate([m.rls.p0 for m in mods])) * sc
-        pk["n_used"] = np.array([o_ + CFG_LEN + N_USED for o_ in rls_offsets], np.int64)  # stats[N_USED]
-        pk["known"] = [(i, m, self._known_sources(m)) for i, m in enumerate(mods) if m.spec.known]
+        # per module with known terms: (index, known_acc, its P (the estimator's own array, read by
+        # the same product as the per-module path), sources (module, parameter, reference, scale))
+        pk["known"] = [(i, m.known_acc, m.rls._P, [(src, j, c_ref, None if src is None else mods[src].scale[j])
+                                                   for src, j, c_ref in self._known_sources(m)])
+                       for i, m in enumerate(mods) if m.spec.known]
+        pk["rls"] = [m.rls for m in mods]
         # rows: every module's parameters, then its combinations (estimate_keys order)
         rows_per_mod, par_rows, combos, templates, idents = [], [], [], [], []
         r = 0
@@ -885,18 +891,30 @@ class MonitoringCore:
             n = sizes[i]
             par_rows.extend(range(r, r + n))
             if wrows:
-                combos.append((i, vec_off[i], n, W, wrows, np.arange(r + n, r + n + len(wrows)),
-                               np.empty(len(wrows)), np.empty(len(wrows))))
+                combos.append((i, vec_off[i], n, W, wrows, r + n, r + n + len(wrows)))
             rows_per_mod.append(len(tmpl))
             templates.extend(tmpl)
             idents.extend(idn)
             r += len(tmpl)
         pk["rows_per_mod"] = np.array(rows_per_mod, np.int64)
+        pk["rows_per_mod_list"] = rows_per_mod
+        pk["scales"] = [m.scale for m in mods]
         pk["par_rows"] = np.array(par_rows, np.int64)
         pk["combos"] = combos
         pk["templates"] = templates
         pk["ident_rows"] = np.array(idents, bool)
-        pk["row_buf"] = np.empty((3, r))
+        pk["row_buf"] = np.zeros((3, r))
+        pk["settled"] = np.zeros(r, bool)
+        # ck.estimate_rows tables
+        pk["comb_tab"] = np.array([(mat_off[i], n, a, lo, hi, 0) for i, a, n, _, _, lo, hi in combos], np.int64).reshape(-1, 6)
+        w_off = 0
+        for k, (_, _, n, W, *_rest) in enumerate(combos):
+            pk["comb_tab"][k, ck.C_W] = w_off
+            w_off += W.size
+        pk["comb_w"] = np.concatenate([np.ascontiguousarray(c[3]).ravel() for c in combos]) if combos else np.zeros(0)
+        ends = np.cumsum(rows_per_mod)
+        pk["mod_tab"] = np.array([(o_ + CFG_LEN + N_USED, e - k, e) for o_, e, k in zip(rls_offsets, ends, rows_per_mod)],
+                                 np.int64).reshape(-1, 3)
         return pk
 
     def _solve_packed(self, with_cov: bool = True) -> None:
@@ -906,41 +924,42 @@ class MonitoringCore:
         the known-term corrections theta' -= c P' r', cov' += var_c g g^T (sources read before any
         correction, as the per-module path reads them)."""
         pk = self._packed
-        mods = self.modules
         flags = pk["flags"]
-        rlss = [m.rls for m in mods]
-        flags[:, :2] = [(r._theta_valid, r._p_valid) for r in rlss]
+        rlss = pk["rls"]
+        flags[:, :2] = list(map(_VALID_FLAGS, rlss))
         rls_solve_many(self._rls_flat, pk["tab"] if with_cov else pk["tab_values"], flags, pk["theta"], pk["p"],
                        pk["mid"], pk["cov"])
         for r, ok in zip(rlss, flags[:, F_P_OK].tolist()):
             r._theta_valid = True
-            r._p_valid = bool(ok)
+            r._p_valid = ok == 1
         if with_cov:
             white = flags[:, F_WHITE]
-            for members, Pg, Mg, Cg in pk["groups"]:
-                w = white[members]
-                if not w.any():
+            if not white.any():  # the usual case after the first batches
+                for _, Pg, Mg, Cg in pk["groups"]:
                     np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
-                elif not w.all():
-                    keep = w == 0
-                    Cg[keep] = np.matmul(np.matmul(Pg, Mg), Pg)[keep]
+            elif not white.all():
+                for members, Pg, Mg, Cg in pk["groups"]:
+                    keep = white[members] == 0
+                    if keep.all():
+                        np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
+                    elif keep.any():
+                        Cg[keep] = np.matmul(np.matmul(Pg, Mg), Pg)[keep]
         if not pk["known"]:
             return
         theta_v, cov_v = pk["theta_v"], pk["cov_v"]
         terms = []
-        for i, m, srcs in pk["known"]:
-            for k, (src, j, c_ref) in enumerate(srcs):
+        for i, acc, P, srcs in pk["known"]:
+            for k, (src, j, c_ref, s_j) in enumerate(srcs):
                 if src is None:
-                    c, var_c = c_ref, 0.0
+                    terms.append((i, acc[k], P, c_ref, 0.0))
                 else:
-                    c = float(theta_v[src][j] * mods[src].scale[j])
-                    var_c = float(cov_v[src][j, j] * mods[src].scale[j] ** 2) if with_cov else 0.0
-                terms.append((i, m, k, c, var_c))
-        for i, m, k, c, var_c in terms:
-            g = m.rls._P @ m.known_acc[k]
+                    terms.append((i, acc[k], P, float(theta_v[src][j] * s_j),
+                                  float(cov_v[src][j, j] * s_j ** 2) if with_cov else 0.0))
+        for i, acc, P, c, var_c in terms:
+            g = P @ acc
             theta_v[i] -= c * g
             if with_cov:
-                cov_v[i] += var_c * np.outer(g, g)
+                cov_v[i] += var_c * (g[:, None] * g[None, :])  # np.outer's product
 
     def _estimate_values_packed(self) -> np.ndarray:
         self._solve_packed(with_cov=False)
@@ -950,38 +969,34 @@ class MonitoringCore:
             return vals
         out = np.empty(pk["row_buf"].shape[1])
         out[pk["par_rows"]] = vals
-        for _, a, n, _, wrows, rows, _, _ in pk["combos"]:
+        for _, a, n, _, wrows, lo, hi in pk["combos"]:
             theta = vals[a:a + n]
-            out[rows] = [float(w @ theta) for w in wrows]
+            out[lo:hi] = [float(w @ theta) for w in wrows]
         return out
 
     def _estimates_packed(self) -> list[ParameterEstimate]:
         self._solve_packed()
         pk = self._packed
-        sc, d0, pr = pk["sc"], pk["d0"], pk["par_rows"]
-        vals = pk["theta"] * sc
-        buf = pk["row_buf"]
-        v_rows, s_rows, r_rows = buf[0], buf[1], buf[2]
-        v_rows[pr] = vals
-        s_rows[pr] = np.sqrt(np.maximum((pk["cov"][pk["diag"]] * sc) * sc, 0.0))
-        r_rows[pr] = np.sqrt(np.maximum((pk["p"][pk["diag"]] * sc) * sc, 0.0) / d0)
-        p_v, cov_v, mods = pk["p_v"], pk["cov_v"], self.modules
-        for i, a, n, W, wrows, rows, sd, rs in pk["combos"]:
+        vals = pk["theta"] * pk["sc"]
+        rows = pk["row_buf"]
+        v_rows = rows[0]
+        for _, a, n, _, wrows, lo, hi in pk["combos"]:
             theta = vals[a:a + n]
-            v_rows[rows] = [float(w @ theta) for w in wrows]  # as estimate_values
-            ck.combination_stats(W, cov_v[i], p_v[i], mods[i].scale, d0[a:a + n], sd, rs)
-            s_rows[rows] = sd
-            r_rows[rows] = rs
-        used = self._rls_flat[pk["n_used"]] >= self.min_used_ticks
-        per = pk["rows_per_mod"]
-        settled = (np.repeat(used, per) & pk["ident_rows"] & (r_rows < 0.5)).tolist()
-        frozen = np.repeat(np.array([bool(m.frozen) for m in mods]), per).tolist()
+            v_rows[lo:hi] = [float(w @ theta) for w in wrows]  # as estimate_values
+        settled = pk["settled"]
+        ck.estimate_rows(vals, pk["cov"], pk["p"], pk["diag"], pk["sc"], pk["d0"], pk["par_rows"], pk["comb_tab"],
+                         pk["comb_w"], pk["mod_tab"], self._rls_flat, float(self.min_used_ticks), pk["ident_rows"],
+                         rows, settled)
+        frozen = []
+        for m, k in zip(self.modules, pk["rows_per_mod_list"]):
+            frozen += [bool(m.frozen)] * k
+        v_rows, s_rows, settled = v_rows.tolist(), rows[1].tolist(), settled.tolist()
         si = self.sample_index
         out = []
         if _FAST_RECORDS:
             new = object.__new__
             append = out.append
-            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows.tolist(), s_rows.tolist(), settled, frozen):
+            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows, s_rows, settled, frozen):
                 e = new(ParameterEstimate)
                 d = e.__dict__
                 d.update(tmpl)
@@ -992,7 +1007,7 @@ class MonitoringCore:
                 d["frozen"] = fr
                 append(e)
         else:
-            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows.tolist(), s_rows.tolist(), settled, frozen):
+            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows, s_rows, settled, frozen):
                 out.append(ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": st, "sample_index": si,
                                                 "frozen": fr}))
         return out

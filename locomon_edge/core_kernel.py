@@ -442,3 +442,63 @@ def combination_stats_py(W, cov_n, P_n, scale, d0, std_out, res_out):
             den += (wi * float(d0[i])) * wi
         std_out[r] = math.sqrt(max(qc, 0.0))
         res_out[r] = math.sqrt(max(qp, 0.0) / den) if den > 0 else 1.0
+
+
+# estimate_rows tables (int64): per module with combinations, per module
+C_MAT, C_N, C_VEC, C_LO, C_HI, C_W = range(6)
+E_USED, E_LO, E_HI = range(3)
+
+
+@njit(cache=True)
+def _max0(x):
+    """np.maximum(x, 0.0): NaN propagates."""
+    return x if (x > 0.0 or x != x) else 0.0
+
+
+@njit(cache=True, error_model="numpy")  # x / 0 is inf or NaN, as in numpy (not ZeroDivisionError)
+def estimate_rows(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stats_flat, min_used, ident, rows, settled):
+    """The numbers of :meth:`~locomon_edge.core.MonitoringCore.estimates`' rows from the packed
+    solutions (cov, P flat, diag the index of each parameter's diagonal entry; vals = theta
+    scale, sc scale, d0 the prior's diagonal, all (n_par,) in module order): rows[0/1/2, r] =
+    estimate / std / resolution of row r and settled[r] (used, identifiable, resolution < 0.5).
+
+    Parameter j (row par_rows[j]): std = sqrt(max((cov_jj s_j) s_j, 0)), res = sqrt(max((P_jj
+    s_j) s_j, 0) / d0_j); the estimate is left to vals (rows[0, par_rows] = vals). Combinations of
+    module comb[k] (rows C_LO..C_HI, weights comb_w[C_W:] row by row): std and res by
+    :func:`combination_stats` (their estimates rows[0] are the caller's, w @ theta). A module
+    (mods[m]: E_USED index of its used-tick count in stats_flat, rows E_LO..E_HI) is used when
+    that count >= min_used. Twin: :func:`estimate_rows_py`."""
+    for j in range(par_rows.shape[0]):
+        r = par_rows[j]
+        s = sc[j]
+        rows[0, r] = vals[j]
+        rows[1, r] = math.sqrt(_max0((cov[diag[j]] * s) * s))
+        rows[2, r] = math.sqrt(_max0((P[diag[j]] * s) * s) / d0[j])
+    for k in range(comb.shape[0]):
+        mo = comb[k, C_MAT]
+        n = comb[k, C_N]
+        a = comb[k, C_VEC]
+        lo = comb[k, C_LO]
+        hi = comb[k, C_HI]
+        wo = comb[k, C_W]
+        combination_stats(comb_w[wo:wo + (hi - lo) * n].reshape((hi - lo, n)), cov[mo:mo + n * n].reshape((n, n)),
+                          P[mo:mo + n * n].reshape((n, n)), sc[a:a + n], d0[a:a + n], rows[1, lo:hi], rows[2, lo:hi])
+    for m in range(mods.shape[0]):
+        used = stats_flat[mods[m, E_USED]] >= min_used
+        for r in range(mods[m, E_LO], mods[m, E_HI]):
+            settled[r] = used and ident[r] and rows[2, r] < 0.5
+
+
+def estimate_rows_py(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stats_flat, min_used, ident, rows, settled):
+    """Plain numpy twin of :func:`estimate_rows` (the per-module path's expressions)."""
+    rows[0, par_rows] = vals
+    rows[1, par_rows] = np.sqrt(np.maximum((cov[diag] * sc) * sc, 0.0))
+    rows[2, par_rows] = np.sqrt(np.maximum((P[diag] * sc) * sc, 0.0) / d0)
+    for k in range(comb.shape[0]):
+        mo, n, a, lo, hi, wo = (int(x) for x in comb[k])
+        combination_stats_py(comb_w[wo:wo + (hi - lo) * n].reshape(hi - lo, n), cov[mo:mo + n * n].reshape(n, n),
+                             P[mo:mo + n * n].reshape(n, n), sc[a:a + n], d0[a:a + n], rows[1, lo:hi], rows[2, lo:hi])
+    for m in range(mods.shape[0]):
+        used = bool(stats_flat[mods[m, E_USED]] >= min_used)
+        for r in range(int(mods[m, E_LO]), int(mods[m, E_HI])):
+            settled[r] = bool(used and ident[r] and rows[2, r] < 0.5)

@@ -208,3 +208,42 @@ def test_an_old_checkpoint_is_refused_with_its_version():
     st["meta/version"] = np.array(1)
     with pytest.raises(ValueError, match="state version 1"):
         MonitoringCore(cfg).load_state_dict(st)
+
+
+def test_estimate_rows_equals_its_numpy_twin_to_the_bit():
+    """Rows of two modules (4 and 3 parameters, the first with two combinations) interleaved as
+    estimates() orders them; negative and NaN diagonals, a zero prior diagonal, a module not used."""
+    from locomon_edge.core_kernel import estimate_rows, estimate_rows_py
+
+    rng = np.random.default_rng(9)
+    sizes = (4, 3)
+    mats = [rng.normal(size=(n, n)) for n in sizes]
+    cov = np.concatenate([(A @ A.T).ravel() for A in mats])
+    P = np.concatenate([np.linalg.inv(A @ A.T + np.eye(len(A))).ravel() for A in mats])
+    cov[0] = -1e-9  # a rounding-negative variance
+    cov[16 + 4] = np.nan
+    P[5] = -2e-12
+    diag = np.array([0, 5, 10, 15, 16, 20, 24])
+    sc = rng.uniform(1e3, 1e7, 7)
+    d0 = rng.uniform(0.5, 2.0, 7) * sc * sc
+    d0[6] = 0.0
+    vals = rng.normal(size=7) * sc
+    par_rows = np.array([0, 1, 2, 3, 6, 7, 8])  # module 0: rows 0-5 (4 parameters, 2 combinations), module 1: 6-8
+    W = rng.normal(size=(2, 4))
+    comb = np.array([[0, 4, 0, 4, 6, 0]], np.int64)
+    stats_flat = np.array([0.0, 7.0, 3.0])
+    mods = np.array([[1, 0, 6], [2, 6, 9]], np.int64)  # used counts 7 and 3 against min_used 5
+    ident = np.array([1, 1, 0, 1, 1, 1, 1, 0, 1], bool)
+    outs = []
+    for f in (estimate_rows, estimate_rows_py):
+        rows, settled = np.full((3, 9), 5.0), np.zeros(9, bool)
+        rows[0, 4:6] = [1.5, 2.5]  # the combinations' estimates: the caller's
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f(vals, cov, P, diag, sc, d0, par_rows, comb, W.ravel(), mods, stats_flat, 5.0, ident, rows, settled)
+        outs.append((rows, settled))
+    assert outs[0][0].tobytes() == outs[1][0].tobytes() and np.array_equal(outs[0][1], outs[1][1])
+    rows, settled = outs[0]
+    assert np.array_equal(rows[0], np.r_[vals[:4], 1.5, 2.5, vals[4:]])
+    assert rows[1, 0] == 0.0 and np.isnan(rows[1, 7]) and rows[2, 1] == 0.0 and np.isinf(rows[2, 8])
+    assert not settled[6:].any() and not settled[2]  # module 1 not used; row 2 not identifiable
+    assert np.array_equal(settled[:6], ident[:6] & (rows[2, :6] < 0.5)) and settled[:6].any()
