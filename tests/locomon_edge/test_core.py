@@ -259,12 +259,15 @@ def _record_bits(est):
             for e in est]
 
 
-@pytest.mark.parametrize("fused", [True, False])
-def test_packed_estimates_equal_the_per_module_path_to_the_bit(cfg, channels, fused):
+@pytest.mark.parametrize("fused, algorithm", [(True, "rls"), (False, "rls"), (True, "bias_compensated")])
+def test_packed_estimates_equal_the_per_module_path_to_the_bit(cfg, channels, fused, algorithm):
     """estimates() / estimate_values() (every estimator solved in one call) give the records and
     values of the module-by-module path (each estimator's lazy properties) to the bit: at the
     prior, before and after two batches, with lost frames, after a module's reset and after a
     checkpoint is restored, on twin cores fed the same blocks."""
+    if algorithm != "rls":
+        cfg = load_config(None, {"sensors.layout": "recommended", "estimator.min_used_s": 1.0,
+                                 "estimator.algorithm": algorithm})
     n = channels.shape[0]
     valid = np.ones((n, 2), bool)
     valid[2100:2400, 1] = False  # bus B lost for 0.3 s: its modules freeze, then settle again
@@ -290,3 +293,4 @@ def test_packed_estimates_equal_the_per_module_path_to_the_bit(cfg, channels, fu
     assert settled and frozen  # both branches of each flag were compared
     assert any(m.known_acc.any() for m in a.modules)
     assert a.estimate_values().tobytes() == np.array([e.estimate for e in eb]).tobytes()
+    assert (algorithm == "rls") == all(m.rls.compensation_factor == 0.0 for m in a.modules)
