@@ -307,7 +307,7 @@ class MonitoringCore:
         if self.fused:
             self._build_fused(rls_offsets)
         # estimates() solves every plain estimator in one call (rls_solve_many); tracking ones per module
-        self._packed = self._build_packed(rls_offsets) if not es.tracking else None
+        self._packed = self._build_packed(rls_offsets) if (self.modules and not es.tracking) else None
 
     # ------------------------------------------------------------------------------------
     def _build_fused(self, rls_offsets) -> None:
@@ -898,7 +898,6 @@ class MonitoringCore:
             r += len(tmpl)
         pk["rows_per_mod"] = np.array(rows_per_mod, np.int64)
         pk["rows_per_mod_list"] = rows_per_mod
-        pk["scales"] = [m.scale for m in mods]
         pk["par_rows"] = np.array(par_rows, np.int64)
         pk["combos"] = combos
         pk["templates"] = templates
