@@ -926,17 +926,17 @@ class MonitoringCore:
         flags = pk["flags"]
         rlss = pk["rls"]
         flags[:, :2] = list(map(_VALID_FLAGS, rlss))
-        rls_solve_many(self._rls_flat, pk["tab"] if with_cov else pk["tab_values"], flags, pk["theta"], pk["p"],
-                       pk["mid"], pk["cov"])
+        n_white = rls_solve_many(self._rls_flat, pk["tab"] if with_cov else pk["tab_values"], flags, pk["theta"],
+                                 pk["p"], pk["mid"], pk["cov"])
         for r, ok in zip(rlss, flags[:, F_P_OK].tolist()):
             r._theta_valid = True
             r._p_valid = ok == 1
         if with_cov:
-            white = flags[:, F_WHITE]
-            if not white.any():  # the usual case after the first batches
+            if n_white == 0:  # the usual case after the first batches
                 for _, Pg, Mg, Cg in pk["groups"]:
                     np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
-            elif not white.all():
+            elif n_white < len(rlss):
+                white = flags[:, F_WHITE]
                 for members, Pg, Mg, Cg in pk["groups"]:
                     keep = white[members] == 0
                     if keep.all():

@@ -864,7 +864,9 @@ def rls_solve_many(flat, tab, flags, theta_out, p_out, mid_out, cov_out):
     with sigma^2 = :meth:`RecursiveLeastSquares.residual_variance` (0 if not finite): before two
     batches F_WHITE = 1 and cov_out = sigma^2 P (the covariance); else F_WHITE = 0 and mid_out =
     (W2 / OM_NORM) Omega + diag(sigma^2 c0 / p0) (the covariance is then P mid P, left to the
-    caller's matrix product, which keeps the bits of ``P @ mid @ P``)."""
+    caller's matrix product, which keeps the bits of ``P @ mid @ P``). Returns the number of
+    estimators with F_WHITE = 1 (0 unless some S_WANT is 2)."""
+    n_white = 0
     for i in range(tab.shape[0]):
         offset = tab[i, S_OFF]
         n = tab[i, S_N]
@@ -906,6 +908,7 @@ def rls_solve_many(flat, tab, flags, theta_out, p_out, mid_out, cov_out):
             s2 = 0.0
         if stats[N_BATCHES] < 2 or stats[OM_NORM] <= 0:
             flags[i, F_WHITE] = 1
+            n_white += 1
             for r in range(n):
                 for q in range(n):
                     cov_out[mo + r * n + q] = s2 * P[r, q]
@@ -919,6 +922,7 @@ def rls_solve_many(flat, tab, flags, theta_out, p_out, mid_out, cov_out):
             for r in range(n):
                 for q in range(n):
                     mid_out[mo + r * n + q] = a * omega[r, q] + ((f * prior_info[r]) if r == q else 0.0)
+    return n_white
 
 
 # --------------------------------------------------------------------------------------

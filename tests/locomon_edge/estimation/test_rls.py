@@ -346,7 +346,8 @@ def test_solve_many_equals_each_estimators_lazy_properties_to_the_bit():
             flags = np.array([(e._theta_valid, e._p_valid, 7) for e in a], np.int64)
             tab[:, S_WANT] = want
             theta, p, mid, cov = np.zeros(sum(sizes)), np.zeros(n_mat), np.zeros(n_mat), np.zeros(n_mat)
-            rls_solve_many(flat, tab, flags, theta, p, mid, cov)
+            n_white = rls_solve_many(flat, tab, flags, theta, p, mid, cov)
+            assert n_white == (flags[:, F_WHITE].sum() if want == 2 else 0)
             assert flags[:, F_THETA_OK].all() and (flags[:, F_P_OK].all() or want == 0)
             for k, (ea, eb) in enumerate(zip(a, b)):
                 n, v, mo = sizes[k], tab[k, S_VEC], tab[k, S_MAT]
