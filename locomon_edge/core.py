@@ -867,9 +867,6 @@ class MonitoringCore:
         p_out, mid_out, cov_out = np.zeros(o), np.zeros(o), np.zeros(o)
         pk = {"tab": tab, "tab_values": tab_values, "flags": np.zeros((n_mod, 3), np.int64),
               "theta": theta, "p": p_out, "mid": mid_out, "cov": cov_out}
-        pk["theta_v"] = [theta[vec_off[i]:vec_off[i] + sizes[i]] for i in range(n_mod)]
-        pk["p_v"] = [p_out[mat_off[i]:mat_off[i] + sizes[i] ** 2].reshape(sizes[i], sizes[i]) for i in range(n_mod)]
-        pk["cov_v"] = [cov_out[mat_off[i]:mat_off[i] + sizes[i] ** 2].reshape(sizes[i], sizes[i]) for i in range(n_mod)]
         pk["groups"] = [(members, p_out[a:a + members.size * n * n].reshape(members.size, n, n),
                          mid_out[a:a + members.size * n * n].reshape(members.size, n, n),
                          cov_out[a:a + members.size * n * n].reshape(members.size, n, n)) for a, n, members in groups]
@@ -877,11 +874,19 @@ class MonitoringCore:
         sc = np.concatenate([m.scale for m in mods])
         pk["sc"] = sc
         pk["d0"] = (sc * np.concatenate([m.rls.p0 for m in mods])) * sc
-        # per module with known terms: (index, known_acc, its P (the estimator's own array, read by
-        # the same product as the per-module path), sources (module, parameter, reference, scale))
-        pk["known"] = [(i, m.known_acc, m.rls._P, [(src, j, c_ref, None if src is None else mods[src].scale[j])
-                                                   for src, j, c_ref in self._known_sources(m)])
-                       for i, m in enumerate(mods) if m.spec.known]
+        # known terms (ck.known_correct): per term g = P r from the estimator's own P and known_acc
+        # row (the same product as the per-module path), the target and the source in the outputs
+        kg, kt, kf = [], [], []
+        for i, m in enumerate(mods):
+            for k, (src, j, c_ref) in enumerate(self._known_sources(m) if m.spec.known else ()):
+                kg.append((m.rls._P, m.known_acc[k], sizes[i]))
+                kt.append((vec_off[i], mat_off[i], sizes[i], -1 if src is None else vec_off[src] + j,
+                           0 if src is None else mat_off[src] + j * (sizes[src] + 1)))
+                kf.append((c_ref, 1.0 if src is None else mods[src].scale[j], 0.0, 0.0))
+        pk["known_g"] = kg
+        pk["known_kt"] = np.array(kt, np.int64).reshape(-1, 5)
+        pk["known_kf"] = np.array(kf, np.float64).reshape(-1, 4)
+        pk["known_G"] = np.zeros((len(kg), max(sizes)))
         pk["rls"] = [m.rls for m in mods]
         # rows: every module's parameters, then its combinations (estimate_keys order)
         rows_per_mod, par_rows, combos, templates, idents = [], [], [], [], []
@@ -943,22 +948,11 @@ class MonitoringCore:
                         np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
                     elif keep.any():
                         Cg[keep] = np.matmul(np.matmul(Pg, Mg), Pg)[keep]
-        if not pk["known"]:
-            return
-        theta_v, cov_v = pk["theta_v"], pk["cov_v"]
-        terms = []
-        for i, acc, P, srcs in pk["known"]:
-            for k, (src, j, c_ref, s_j) in enumerate(srcs):
-                if src is None:
-                    terms.append((i, acc[k], P, c_ref, 0.0))
-                else:
-                    terms.append((i, acc[k], P, float(theta_v[src][j] * s_j),
-                                  float(cov_v[src][j, j] * s_j ** 2) if with_cov else 0.0))
-        for i, acc, P, c, var_c in terms:
-            g = P @ acc
-            theta_v[i] -= c * g
-            if with_cov:
-                cov_v[i] += var_c * (g[:, None] * g[None, :])  # np.outer's product
+        if pk["known_g"]:
+            G = pk["known_G"]
+            for t, (P, acc, n) in enumerate(pk["known_g"]):
+                np.matmul(P, acc, out=G[t, :n])  # g = P r, the per-module path's product
+            ck.known_correct(pk["theta"], pk["cov"], pk["known_kt"], pk["known_kf"], G, with_cov)
 
     def _estimate_values_packed(self) -> np.ndarray:
         self._solve_packed(with_cov=False)

@@ -502,3 +502,62 @@ def estimate_rows_py(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, s
         used = bool(stats_flat[mods[m, E_USED]] >= min_used)
         for r in range(int(mods[m, E_LO]), int(mods[m, E_HI])):
             settled[r] = bool(used and ident[r] and rows[2, r] < 0.5)
+
+
+# known_correct table columns (int64, one row per known term)
+KT_VEC, KT_MAT, KT_N, KT_SRC, KT_SRC_DIAG = range(5)
+# known_correct float columns: reference value, source scale, then scratch (c, var_c)
+KF_REF, KF_SCALE, KF_C, KF_VAR = range(4)
+
+
+@njit(cache=True)
+def known_correct(theta, cov, kt, kf, G, with_cov):
+    """Known-term corrections of :meth:`~locomon_edge.core.MonitoringCore.estimates` on the
+    packed solutions (theta flat, cov flat n x n blocks), in place: per term t of the module at
+    kt[t] (theta at KT_VEC, cov at KT_MAT, n = KT_N) with g = G[t, :n] = P r (the caller's
+    product) and its coefficient c = theta[KT_SRC] s (s = kf[t, KF_SCALE]; KT_SRC < 0: c = the
+    reference kf[t, KF_REF]) of variance var_c = cov[KT_SRC_DIAG] s^2 (0 for a reference):
+
+        theta -= c g,    cov += var_c (g g^T)   (if with_cov)
+
+    every c and var_c read before any correction (as the per-module path reads its sources).
+    Twin: :func:`known_correct_py`."""
+    for t in range(kt.shape[0]):
+        src = kt[t, KT_SRC]
+        if src < 0:
+            kf[t, KF_C] = kf[t, KF_REF]
+            kf[t, KF_VAR] = 0.0
+        else:
+            s = kf[t, KF_SCALE]
+            kf[t, KF_C] = theta[src] * s
+            kf[t, KF_VAR] = cov[kt[t, KT_SRC_DIAG]] * (s * s) if with_cov else 0.0
+    for t in range(kt.shape[0]):
+        v = kt[t, KT_VEC]
+        mo = kt[t, KT_MAT]
+        n = kt[t, KT_N]
+        c = kf[t, KF_C]
+        for r in range(n):
+            theta[v + r] -= c * G[t, r]
+        if with_cov:
+            var_c = kf[t, KF_VAR]
+            for r in range(n):
+                for q in range(n):
+                    cov[mo + r * n + q] += var_c * (G[t, r] * G[t, q])
+
+
+def known_correct_py(theta, cov, kt, kf, G, with_cov):
+    """numpy twin of :func:`known_correct` (the per-module path's expressions)."""
+    cs = []
+    for t in range(kt.shape[0]):
+        src = int(kt[t, KT_SRC])
+        if src < 0:
+            cs.append((float(kf[t, KF_REF]), 0.0))
+        else:
+            s = kf[t, KF_SCALE]
+            cs.append((float(theta[src] * s), float(cov[kt[t, KT_SRC_DIAG]] * s ** 2) if with_cov else 0.0))
+    for t, (c, var_c) in enumerate(cs):
+        v, mo, n = (int(x) for x in kt[t, :3])
+        g = G[t, :n]
+        theta[v:v + n] -= c * g
+        if with_cov:
+            cov[mo:mo + n * n] += (var_c * np.outer(g, g)).ravel()

@@ -247,3 +247,33 @@ def test_estimate_rows_equals_its_numpy_twin_to_the_bit():
     assert rows[1, 0] == 0.0 and np.isnan(rows[1, 7]) and rows[2, 1] == 0.0 and np.isinf(rows[2, 8])
     assert not settled[6:].any() and not settled[2]  # module 1 not used; row 2 not identifiable
     assert np.array_equal(settled[:6], ident[:6] & (rows[2, :6] < 0.5)) and settled[:6].any()
+
+
+@pytest.mark.parametrize("with_cov", [True, False])
+def test_known_correct_equals_its_numpy_twin_to_the_bit(with_cov):
+    """Three terms: module 1 (n 3) has a reference term and one from module 0's parameter 1,
+    module 0 (n 2) one from module 1's parameter 2, which must be read before module 1 is corrected."""
+    from locomon_edge.core_kernel import known_correct, known_correct_py
+
+    rng = np.random.default_rng(4)
+    theta = rng.normal(size=5)  # module 0: 0-1, module 1: 2-4
+    cov = rng.normal(size=4 + 9)  # module 0: 0-3, module 1: 4-12
+    kt = np.array([[2, 4, 3, -1, 0], [2, 4, 3, 1, 3], [0, 0, 2, 4, 12]], np.int64)
+    kf = np.array([[1.7e5, 1.0, 0, 0], [0.0, 2.5e4, 0, 0], [0.0, 3.0e3, 0, 0]])
+    G = rng.normal(size=(3, 3))
+    outs = []
+    for f in (known_correct, known_correct_py):
+        th, cv, k = theta.copy(), cov.copy(), kf.copy()
+        f(th, cv, kt, k, G, with_cov)
+        outs.append((th, cv))
+    assert outs[0][0].tobytes() == outs[1][0].tobytes() and outs[0][1].tobytes() == outs[1][1].tobytes()
+    th, cv = outs[0]
+    c = [1.7e5, theta[1] * 2.5e4, theta[4] * 3.0e3]  # sources before any correction
+    want = theta.copy()
+    want[2:] -= c[0] * G[0] + c[1] * G[1]
+    want[:2] -= c[2] * G[2, :2]
+    assert np.allclose(th, want, rtol=1e-12, atol=0)
+    if with_cov:
+        assert np.allclose(cv[:4], cov[:4] + (cov[12] * 3.0e3**2) * np.outer(G[2, :2], G[2, :2]).ravel(), rtol=1e-12)
+    else:
+        assert np.array_equal(cv, cov)
