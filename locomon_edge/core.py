@@ -910,15 +910,16 @@ class MonitoringCore:
         pk["row_buf"] = np.zeros((3, r))
         pk["settled"] = np.zeros(r, bool)
         # ck.estimate_rows tables
-        pk["comb_tab"] = np.array([(mat_off[i], n, a, lo, hi, 0) for i, a, n, _, _, lo, hi in combos], np.int64).reshape(-1, 6)
+        pk["comb_tab"] = np.array([(mat_off[i], n, a, lo, hi, 0) for i, a, n, _, _, lo, hi in combos],
+                                  np.int64).reshape(-1, 6)
         w_off = 0
         for k, (_, _, n, W, *_rest) in enumerate(combos):
             pk["comb_tab"][k, ck.C_W] = w_off
             w_off += W.size
         pk["comb_w"] = np.concatenate([np.ascontiguousarray(c[3]).ravel() for c in combos]) if combos else np.zeros(0)
         ends = np.cumsum(rows_per_mod)
-        pk["mod_tab"] = np.array([(o_ + CFG_LEN + N_USED, e - k, e) for o_, e, k in zip(rls_offsets, ends, rows_per_mod)],
-                                 np.int64).reshape(-1, 3)
+        pk["mod_tab"] = np.array([(o_ + CFG_LEN + N_USED, e - k, e)
+                                  for o_, e, k in zip(rls_offsets, ends, rows_per_mod)], np.int64).reshape(-1, 3)
         return pk
 
     def _solve_packed(self, with_cov: bool = True) -> None:

@@ -489,7 +489,8 @@ def estimate_rows(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stat
             settled[r] = used and ident[r] and rows[2, r] < 0.5
 
 
-def estimate_rows_py(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stats_flat, min_used, ident, rows, settled):
+def estimate_rows_py(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stats_flat, min_used, ident, rows,
+                     settled):
     """Plain numpy twin of :func:`estimate_rows` (the per-module path's expressions)."""
     rows[0, par_rows] = vals
     rows[1, par_rows] = np.sqrt(np.maximum((cov[diag] * sc) * sc, 0.0))

@@ -311,8 +311,8 @@ def test_solve_many_equals_each_estimators_lazy_properties_to_the_bit():
     def make(flat):
         ests = []
         for k, n in enumerate(sizes):
-            e = RecursiveLeastSquares(n, 0.9995 if k == 1 else 1.0, theta0=rng.normal(size=n), p0=rng.uniform(0.5, 3.0, n),
-                                      batch_ticks=150, buffer=flat[offs[k]:offs[k + 1]])
+            e = RecursiveLeastSquares(n, 0.9995 if k == 1 else 1.0, theta0=rng.normal(size=n),
+                                      p0=rng.uniform(0.5, 3.0, n), batch_ticks=150, buffer=flat[offs[k]:offs[k + 1]])
             if k == 2:
                 s = rng.normal(size=(n, n)) * 1e-3
                 e.set_noise_covariance(s @ s.T, rng.normal(size=n) * 1e-4)
@@ -367,6 +367,7 @@ def test_solve_many_equals_each_estimators_lazy_properties_to_the_bit():
                     whites.add(int(flags[k, F_WHITE]))
                     assert got.tobytes() == ref.tobytes()
             # the state it solved in place is the lazy properties' state
-            assert all(ea.theta.tobytes() == eb.theta.tobytes() and ea.P.tobytes() == eb.P.tobytes() for ea, eb in zip(a, b))
+            assert all(ea.theta.tobytes() == eb.theta.tobytes() and ea.P.tobytes() == eb.P.tobytes()
+                       for ea, eb in zip(a, b))
     assert whites == {0, 1}
     assert a[2].compensation_factor > 0 and a[3].n_updates > 0
