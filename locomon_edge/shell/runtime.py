@@ -95,112 +95,108 @@ def implausible_frames(core) -> dict:
 
 
 @njit(cache=True)
-def _ring_add(values, index, sample_index, block_values):
-    """values[i % n] = float32(block_values[i]), index[i % n] = i for the block's last n samples."""
-    n = values.shape[0]
+def _count(v, scale):
+    """The frame's int16 count of value ``v``: clip(rint(v / scale), -32767, 32767); -32768 when
+    ``v`` is not finite (not available)."""
+    c = v / scale
+    if not np.isfinite(c):
+        return np.int16(-32768)
+    c = np.rint(c)
+    if c > 32767.0:
+        c = 32767.0
+    elif c < -32767.0:
+        c = -32767.0
+    return np.int16(c)
+
+
+@njit(cache=True)
+def _ring_add(counts, index, scale, sample_index, block_values):
+    """counts[i % n] = the int16 counts of block_values[i], index[i % n] = i, for the block's last
+    n samples (n = the ring's length)."""
+    n = counts.shape[0]
     k = sample_index.shape[0]
     for r in range(max(0, k - n), k):
         i = sample_index[r]
         s = i % n
         index[s] = i
-        for j in range(values.shape[1]):
-            values[s, j] = block_values[r, j]
+        for j in range(counts.shape[1]):
+            counts[s, j] = _count(block_values[r, j], scale[j])
 
 
 @njit(cache=True)
-def _ring_window(values, index, scale, first, last):
-    """(indices, int16 counts) of the samples first..last held in the ring: counts =
-    clip(rint(value / scale), -32767, 32767), -32768 where the value is not finite."""
-    n = values.shape[0]
-    nc = values.shape[1]
+def _ring_window(counts, index, first, last):
+    """(indices, int16 counts) of the samples first..last held in the ring."""
+    n = counts.shape[0]
+    nc = counts.shape[1]
     k = 0
     for i in range(first, last + 1):
         if index[i % n] == i:
             k += 1
     idx = np.empty(k, np.int64)
-    counts = np.empty((k, nc), np.int16)
+    out = np.empty((k, nc), np.int16)
     r = 0
     for i in range(first, last + 1):
         s = i % n
         if index[s] != i:
             continue
         idx[r] = i
-        for j in range(nc):
-            v = np.float64(values[s, j]) / scale[j]
-            if np.isfinite(v):
-                c = np.rint(v)
-                if c > 32767.0:
-                    c = 32767.0
-                elif c < -32767.0:
-                    c = -32767.0
-                counts[r, j] = np.int16(c)
-            else:
-                counts[r, j] = -32768
+        out[r] = counts[s]
         r += 1
-    return idx, counts
+    return idx, out
+
+
+def _counts_numpy(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The plain-numpy twin of :func:`_count` over an array (rows x channels)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = values / scale
+    fin = np.isfinite(v)
+    return np.where(fin, np.clip(np.rint(np.where(fin, v, 0.0)), -32767, 32767), -32768).astype(np.int16)
 
 
 class RawRing:
     """The last ``ticks`` samples of every channel by sample index, for alarm raw windows.
 
-    Kept as float32 (exact for int16 counts x scale) and written with slice copies, so a 10-tick
-    block costs two array assignments on the 1 kHz path; a window comes out as the frames' int16
-    counts (-32768 = not available), converted in chunks of ``CHUNK`` rows so no float64 copy of a
-    whole window is made (four windows captured at once used to lift the peak RSS by ~40 MiB)."""
-
-    CHUNK = 2048
+    Kept as the frames' int16 counts (value = counts x scale, -32768 = not available): half the
+    memory of float32 (3.8 MiB for 35 s of 54 channels) and a window is a plain copy. One kernel
+    call a block on the 1 kHz path (~20 us a numpy call there when the caches went cold between
+    10 ms slices)."""
 
     def __init__(self, n_channels: int, ticks: int, scale: np.ndarray | None = None):
-        self.values = np.full((ticks, n_channels), np.nan, np.float32)
+        self.counts = np.full((ticks, n_channels), -32768, np.int16)
         self.index = np.full(ticks, -1, np.int64)
         self.scale = np.ones(n_channels) if scale is None else np.asarray(scale, np.float64)
         self.n = ticks
 
     def add(self, block: TickBlock) -> None:
-        """Keep the block's samples (one kernel call: ~20 us a numpy call on this 1 kHz path when
-        the CPU's caches went cold between 10 ms slices)."""
+        """Keep the block's samples."""
         if block.values.dtype == np.float64 and block.sample_index.dtype == np.int64:
-            _ring_add(self.values, self.index, block.sample_index, block.values)
+            _ring_add(self.counts, self.index, self.scale, block.sample_index, block.values)
         else:
             self.add_numpy(block)
 
     def add_numpy(self, block: TickBlock) -> None:
-        """The plain-numpy twin of :meth:`add` (slice copies)."""
+        """The plain-numpy twin of :meth:`add`."""
         idx = block.sample_index[-self.n :]
-        vals = block.values[-self.n :]
         k = len(idx)
         if k == 0:
             return
-        s = int(idx[0]) % self.n
-        if int(idx[-1]) - int(idx[0]) == k - 1 and s + k <= self.n:  # contiguous, no wrap: slices
-            self.values[s : s + k] = vals
-            self.index[s : s + k] = idx
-        else:
-            slots = idx % self.n
-            self.values[slots] = vals
-            self.index[slots] = idx
+        slots = idx % self.n
+        self.counts[slots] = _counts_numpy(np.asarray(block.values[-self.n :], np.float64), self.scale)
+        self.index[slots] = idx
 
     def window(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """(sample_index, int16 counts) of the samples of [first, last] still in the ring: one
-        kernel pass (the chunked numpy form, :meth:`window_numpy`, held the event loop ~25 ms for a
-        30-s window: a latency spike at every alarm capture)."""
+        """(sample_index, int16 counts) of the samples of [first, last] still in the ring (one
+        kernel pass: no event-loop stall at an alarm capture)."""
         if last < first:
-            return np.zeros(0, np.int64), np.empty((0, self.values.shape[1]), np.int16)
-        return _ring_window(self.values, self.index, self.scale, int(first), int(last))
+            return np.zeros(0, np.int64), np.empty((0, self.counts.shape[1]), np.int16)
+        return _ring_window(self.counts, self.index, int(first), int(last))
 
     def window_numpy(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
         """The plain-numpy twin of :meth:`window`."""
         want = np.arange(first, last + 1)
         slots = want % self.n
         ok = self.index[slots] == want
-        slots = slots[ok]
-        counts = np.empty((len(slots), self.values.shape[1]), np.int16)
-        for a in range(0, len(slots), self.CHUNK):
-            v = self.values[slots[a : a + self.CHUNK]] / self.scale
-            fin = np.isfinite(v)
-            counts[a : a + self.CHUNK] = np.where(fin, np.clip(np.rint(np.where(fin, v, 0.0)), -32767, 32767),
-                                                  -32768)
-        return want[ok], counts
+        return want[ok], self.counts[slots[ok]]
 
 
 class Daemon:

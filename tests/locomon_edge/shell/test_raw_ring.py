@@ -71,12 +71,13 @@ def test_ring_kernel_matches_its_numpy_twin():
         a.add(blk)
         b.add_numpy(blk)
     np.testing.assert_array_equal(a.index, b.index)
-    np.testing.assert_array_equal(a.values, b.values)
-    assert a.values.dtype == np.float32 and (a.index >= 0).all()
+    np.testing.assert_array_equal(a.counts, b.counts)
+    assert a.counts.dtype == np.int16 and (a.index >= 0).all()
+    assert (a.counts == -32768).any() and (a.counts != -32768).any()
     c = RawRing(4, 97, scale)
     for idx in blocks:  # the plain-Python twin of the kernel itself
-        _ring_add.py_func(c.values, c.index, idx.astype(np.int64), values[idx])
-    np.testing.assert_array_equal(c.values, a.values)
+        _ring_add.py_func(c.counts, c.index, c.scale, idx.astype(np.int64), values[idx])
+    np.testing.assert_array_equal(c.counts, a.counts)
 
 
 def test_window_kernel_matches_its_numpy_twin():
@@ -101,7 +102,7 @@ def test_window_kernel_matches_its_numpy_twin():
         np.testing.assert_array_equal(i1, i2)
         np.testing.assert_array_equal(c1, c2)
         assert c1.dtype == np.int16 and i1.dtype == np.int64
-        i3, c3 = _ring_window.py_func(ring.values, ring.index, ring.scale, first, last) if last >= first else (i2, c2)
+        i3, c3 = _ring_window.py_func(ring.counts, ring.index, first, last) if last >= first else (i2, c2)
         np.testing.assert_array_equal(c3, c1)
     i, c = ring.window(800, 1299)
     assert len(i) == 500 and (c == 32767).any() and (c == -32767).any() and (c == -32768).any()
