@@ -52,6 +52,10 @@ def main(args) -> int:
 
     keep_scipy_out()
 
+    from .. import _numba_cache
+
+    stale = _numba_cache.prune_stale()  # kernels of code versions no longer installed
+
     from ..config import load_config
     from ..errors import InputError
 
@@ -85,5 +89,8 @@ def main(args) -> int:
         buses=buses,
         fresh=args.fresh,
     )
-    logging.getLogger(__name__).debug("options %s", opts)
+    log = logging.getLogger(__name__)
+    log.debug("options %s", opts)
+    if stale:
+        log.info("removed the numba caches of other code versions: %s", ", ".join(p.name for p in stale))
     return asyncio.run(Daemon(cfg, shell, opts).run())
