@@ -22,7 +22,7 @@ latencies), so they include whatever load the machine had (printed with the tabl
   subprocess (with a timeout) publishing to a Zenoh subscriber in this process (loopback, no
   multicast scouting or gossip, explicit tcp/127.0.0.1 endpoints). CPU % and peak RSS from
   /proc/<pid>/stat and status over the steady window (first estimate to stop); latency from the
-  daemon's health topic (``latency_ms``: a block's last sample's arrival to the core state that
+  daemon's health topic (``latency_ms``: a block's earliest frame's arrival to the core state that
   includes it); the alarm latency as the alarm's arrival here minus the arrival time of its
   triggering sample (``alarm.last_seen.sample_index``), that sample's wall time taken from the
   health heartbeats (sample index against wall clock, lower envelope); start times to the first
@@ -102,9 +102,10 @@ TARGETS = {  # key: (comparison, bound, unit)
 # Raspberry Pi 4 estimate: Cortex-A72 at 1.5-1.8 GHz against this x86 core (see README): scalar
 # numba/numpy/Python code 3-5x slower per core; the matmul peak lower still (NEON 2x64-bit FMA vs AVX-512).
 PI4_SLOWDOWN = (3.0, 5.0)
+BLOCK_WAIT_MS = 10.0  # daemon.block_ms: a block's first frame waits this long for the block, on any CPU
 PI4_SCALING = {  # how a figure scales with a slower core: "time" (x slowdown), "rate" (/ slowdown), None
     "core_us_per_sample": "time", "core_x_realtime": "rate", "analyze_x_realtime": "rate",
-    "analyze_x_realtime_with_start": "rate", "daemon_cpu_pct": "time", "latency_p99_ms": "time",
+    "analyze_x_realtime_with_start": "rate", "daemon_cpu_pct": "time", "latency_p99_ms": "latency",
     "start_to_first_estimate_s": "time", "start_to_first_estimate_cold_s": "time", "simulate_108s_s": "time",
     "alarm_latency_s": "time",
 }
@@ -671,7 +672,11 @@ def pi4_estimate(key, value) -> str:
     if kind is None or not isinstance(value, (int, float)):
         return ""
     lo, hi = PI4_SLOWDOWN
-    a, b = (value * lo, value * hi) if kind == "time" else (value / hi, value / lo)
+    if kind == "latency":  # the wait for the block to fill is clock time; only the rest is CPU
+        wait = min(value, BLOCK_WAIT_MS)
+        a, b = wait + (value - wait) * lo, wait + (value - wait) * hi
+    else:
+        a, b = (value * lo, value * hi) if kind == "time" else (value / hi, value / lo)
     return f"{_fmt(a)}-{_fmt(b)}"
 
 

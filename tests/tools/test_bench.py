@@ -69,6 +69,8 @@ def test_table_marks_targets_and_unmeasured():
     lo, hi = bench.PI4_SLOWDOWN
     assert bench.pi4_estimate("core_x_realtime", 300.0) == f"{bench._fmt(300 / hi)}-{bench._fmt(300 / lo)}"
     assert bench.pi4_estimate("daemon_cpu_pct", 2.0) == f"{bench._fmt(2 * lo)}-{bench._fmt(2 * hi)}"
+    w = bench.BLOCK_WAIT_MS  # only the latency beyond the block's fill time scales with the CPU
+    assert bench.pi4_estimate("latency_p99_ms", w + 2.0) == f"{bench._fmt(w + 2 * lo)}-{bench._fmt(w + 2 * hi)}"
 
 
 def test_readme_table_goes_between_the_markers_only(tmp_path):
