@@ -96,7 +96,9 @@ def test_fused_checkpoint_continues_in_either_engine(cfg, channels):
         assert_states_close(state(second), state(full))
 
 
-@pytest.mark.parametrize("overrides", [{"estimator.forgetting_factor": 0.9995},  # discounted known terms
+@pytest.mark.parametrize("overrides", [{f"modules.motor_link_{i}.enabled": True for i in (1, 2, 3)},  # the default
+                                       {f"modules.motor_link_{i}.enabled": False for i in (1, 2, 3)},  # paper's three
+                                       {"estimator.forgetting_factor": 0.9995},  # discounted known terms
                                        {"estimator.algorithm": "bias_compensated"},
                                        {"signal_chain.gravity_correction": False}])
 def test_fused_kernel_equals_the_staged_pipeline_in_other_configurations(channels, overrides):

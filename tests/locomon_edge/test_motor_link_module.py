@@ -211,18 +211,6 @@ def test_rls_recovers_the_link_parameters_exactly_on_synthetic_data():
             assert est[(b, mod, name)] == pytest.approx(th[j], rel=1e-6), (key, name)
 
 
-def test_fused_kernel_equals_the_staged_pipeline_with_the_motor_modules(channels):  # noqa: F811
-    cfg = load_config(None, {**ON, "sensors.layout": "recommended", "estimator.min_used_s": 1.0})
-    vals, valid = disturbed(channels)
-    cores = []
-    for fused in (False, True):
-        core = MonitoringCore(cfg, fused=fused)
-        for blk in stream(vals, valid, [97, 300]):
-            core.step(blk)
-        cores.append(core)
-    assert_states_close(state(cores[0]), state(cores[1]))
-
-
 def _simulate(tmp_path_factory, name, faults, speed_kmh=100):
     from simulator.run import simulate, write_outputs
     from simulator.scenario import load_scenario

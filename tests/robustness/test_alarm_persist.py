@@ -8,8 +8,8 @@ import sqlite3
 import time
 
 from locomon_edge.shell import runtime
-from locomon_edge.shell.outbox import Outbox
-from locomon_edge.shell.runtime import Daemon, Options
+
+from ._daemon import offline_daemon
 
 
 class _RecordingLink:
@@ -33,22 +33,12 @@ class _RecordingLink:
         return True
 
 
-def _daemon(config, tmp_path):
-    shell = config.shell.with_state_dir(tmp_path)
-    d = Daemon(config, shell, Options(replay="test"))
-    d._build()
-    d.t_start = time.monotonic()
-    d._utc_anchor = None
-    d.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
-    return d
-
-
 def _event(i):
     return {"sequence": i, "event": "updated", "alarm": {"id": f"loco-0001-{i:06d}", "state": "raised"}}
 
 
 def test_alarm_events_are_durable_before_they_are_published(config, tmp_path):
-    d = _daemon(config, tmp_path)
+    d = offline_daemon(config, tmp_path)
     link = d.link = _RecordingLink(tmp_path / "outbox.sqlite")
     try:
         # snapshots queued ahead of the events must not matter either
@@ -63,7 +53,7 @@ def test_alarm_events_are_durable_before_they_are_published(config, tmp_path):
 
 
 def test_a_stuck_outbox_delays_an_alarm_event_only_boundedly(config, tmp_path, monkeypatch):
-    d = _daemon(config, tmp_path)
+    d = offline_daemon(config, tmp_path)
     link = d.link = _RecordingLink(tmp_path / "outbox.sqlite")
     monkeypatch.setattr(runtime, "ALARM_PERSIST_TIMEOUT_S", 0.2)
     monkeypatch.setattr(d.outbox, "flush", lambda timeout=10.0: (time.sleep(timeout), False)[1])

@@ -4,27 +4,15 @@ Through ``Daemon.on_frames`` and ``Daemon.health`` (the payload published on ``h
 
 from __future__ import annotations
 
-import asyncio
 import json
 import time
 
 import numpy as np
 import pytest
 
-from locomon_edge.shell.runtime import Daemon, Options, implausible_frames
+from locomon_edge.shell.runtime import implausible_frames
 
-
-def _daemon(config, tmp_path):
-    from locomon_edge.shell.outbox import Outbox
-
-    shell = config.shell.with_state_dir(tmp_path)
-    d = Daemon(config, shell, Options(replay="test"))
-    d._build()
-    d.t_start = d._health_t = time.monotonic()
-    d._health_cpu, d._clock_sync, d._loop_lag, d._utc_anchor = 0.0, False, 0.0, None
-    d.stop_event = asyncio.Event()
-    d.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
-    return d
+from ._daemon import offline_daemon
 
 
 def _feed(d, frames, size=512):
@@ -67,8 +55,8 @@ def test_implausible_frames_are_counted_by_reason_in_health(config, tmp_path, si
     tail = replace_frames(six_seconds.take(np.flatnonzero(t >= t.min() + 1.0)), kind, n_bad, rng, frame_ids,
                           bus_of_id, n_ch)
 
-    clean = _daemon(config, tmp_path / "clean")
-    bad = _daemon(config, tmp_path / "bad")
+    clean = offline_daemon(config, tmp_path / "clean")
+    bad = offline_daemon(config, tmp_path / "bad")
     try:
         _feed(clean, six_seconds)
         _feed(bad, head)
@@ -136,7 +124,7 @@ def test_health_latency_is_from_a_blocks_earliest_frame(config, tmp_path, six_se
     latency_last_sample_ms: from its last tick's. Frames 'arrived' at their due time of a replay
     that started 2 s ago, fed in 10 ms slices: a 10-tick block's worst frame waited ~9 ms more than
     its last one, and every latency includes the 2 s backlog."""
-    d = _daemon(config, tmp_path)
+    d = offline_daemon(config, tmp_path)
     try:
         frames = six_seconds.take(np.flatnonzero(six_seconds.timestamp < six_seconds.timestamp.min() + 1.0))
         t0 = float(frames.timestamp.min())

@@ -1,0 +1,22 @@
+"""A daemon built for in-process tests: its chain, outbox and health state, no buses, no Zenoh
+session, no event loop running (callers drive ``on_frames``, ``_publish_event``, ``health``)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+
+from locomon_edge.shell.outbox import Outbox
+from locomon_edge.shell.runtime import Daemon, Options
+
+
+def offline_daemon(config, state_dir: Path) -> Daemon:
+    shell = config.shell.with_state_dir(state_dir)
+    d = Daemon(config, shell, Options(replay="test"))
+    d._build()
+    d.t_start = d._health_t = time.monotonic()
+    d._health_cpu, d._clock_sync, d._loop_lag, d._utc_anchor = 0.0, False, 0.0, None
+    d.stop_event = asyncio.Event()
+    d.outbox = Outbox(Path(state_dir) / "outbox.sqlite", shell.outbox)
+    return d
