@@ -14,16 +14,18 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent
 PREFIX = "numba-"
+_IMPORTS_NUMBA = re.compile(rb"^\s*(?:from|import) numba\b", re.M)  # an import statement, not a mention
 
 
-def jitted_modules(root: Path = PACKAGE) -> list[Path]:
-    """The package's modules that import numba, sorted by path."""
+def _jitted_sources(root: Path) -> list[tuple[Path, bytes]]:
+    """(path, bytes) of the package's modules that import numba, sorted by path (read once)."""
     out = []
     for d, dirs, files in os.walk(root):
         dirs[:] = [x for x in dirs if x != "__pycache__"]
@@ -31,18 +33,23 @@ def jitted_modules(root: Path = PACKAGE) -> list[Path]:
             if f.endswith(".py"):
                 p = Path(d, f)
                 text = p.read_bytes()
-                if b"from numba" in text or b"import numba" in text:
-                    out.append(p)
+                if _IMPORTS_NUMBA.search(text):
+                    out.append((p, text))
     return sorted(out)
+
+
+def jitted_modules(root: Path = PACKAGE) -> list[Path]:
+    """The package's modules that import numba, sorted by path."""
+    return [p for p, _ in _jitted_sources(root)]
 
 
 def source_digest(root: Path = PACKAGE) -> str:
     """16 hex digits of sha256 over the jitted modules' relative paths and bytes."""
     h = hashlib.sha256()
-    for p in jitted_modules(root):
+    for p, text in _jitted_sources(root):
         h.update(p.relative_to(root).as_posix().encode())
         h.update(b"\0")
-        h.update(p.read_bytes())
+        h.update(text)
         h.update(b"\0")
     return h.hexdigest()[:16]
 

@@ -70,8 +70,9 @@ def test_digest_follows_jitted_modules_only(tmp_path):
     pkg = _package(tmp_path, "x + 1")
     d0 = nc.source_digest(pkg)
     assert [p.name for p in nc.jitted_modules(pkg)] == ["callee.py", "caller.py"]
-    (pkg / "plain.py").write_text("X = 2\n")
+    (pkg / "plain.py").write_text('X = 2  # speaks of "from numba" and b"import numba" without importing it\n')
     assert nc.source_digest(pkg) == d0
+    assert [p.name for p in nc.jitted_modules(pkg)] == ["callee.py", "caller.py"]
     (pkg / "callee.py").write_text((pkg / "callee.py").read_text() + "\n# comment\n")
     assert nc.source_digest(pkg) != d0
     cache = pkg / "__pycache__"
