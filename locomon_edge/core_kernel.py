@@ -108,43 +108,38 @@ def _csr_ticks(ptr, col, dat, xT, outT, acc, subtract, n):
 def known_accumulate(K, X, W, lam, k_used, acc):
     """Known-term sums of one module over a block, in place (the staged path calls it too):
 
-        r_j = lam^k_used r_j + sum_t K[t, j] (X[t] (W_t lam^(used ticks after t)))
+        for each used tick t in order:   r_j <- lam r_j + K[t, j] (X[t] W_t)
 
     K (n, n_k) the known terms' regressors, X (n, n_p) the module's regressors, W (n,) weights
-    (0: not used), k_used the ticks the RLS used, acc (n_k, n_p) the sums r. The sum runs from
-    the last tick back (so lam's power counts up) into acc itself."""
+    (0: not used; such a tick is skipped, no discount either, as in the RLS), acc (n_k, n_p) the
+    sums r. Tick by tick in tick order, so the sums after a stream do not depend on how it was
+    cut into blocks. ``k_used`` (the ticks the RLS used) is kept for the callers' signature."""
     n, n_k = K.shape
     n_p = X.shape[1]
-    disc = lam ** k_used if lam < 1.0 else 1.0
-    for j in range(n_k):
-        for p in range(n_p):
-            acc[j, p] *= disc
-    after = 0
-    for t in range(n - 1, -1, -1):
+    for t in range(n):
         wt = W[t]
         if wt == 0.0:
             continue
-        fac = wt * (lam ** after) if lam < 1.0 else wt
-        after += 1
         for j in range(n_k):
             xk = K[t, j]
-            for p in range(n_p):
-                acc[j, p] += xk * (X[t, p] * fac)
+            if lam < 1.0:
+                for p in range(n_p):
+                    acc[j, p] = lam * acc[j, p] + xk * (X[t, p] * wt)
+            else:
+                for p in range(n_p):
+                    acc[j, p] += xk * (X[t, p] * wt)
 
 
 def known_accumulate_py(K, X, W, lam, k_used, acc):
     """Plain-Python twin of :func:`known_accumulate`."""
-    acc *= lam ** k_used if lam < 1.0 else 1.0
-    after = 0
-    for t in range(K.shape[0] - 1, -1, -1):
+    for t in range(K.shape[0]):
         wt = float(W[t])
         if wt == 0.0:
             continue
-        fac = wt * (lam ** after) if lam < 1.0 else wt
-        after += 1
         for j in range(K.shape[1]):
             for p in range(X.shape[1]):
-                acc[j, p] += float(K[t, j]) * (float(X[t, p]) * fac)
+                prod = float(K[t, j]) * (float(X[t, p]) * wt)
+                acc[j, p] = (lam * acc[j, p] + prod) if lam < 1.0 else (acc[j, p] + prod)
 
 
 @njit(cache=True)

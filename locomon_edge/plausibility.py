@@ -8,7 +8,7 @@ bounds what a frame can say. Three checks, each a *reason* counted separately:
 next a channel moves by a few times its typical tick-to-tick change, and a real shock (rail joint,
 impact) moves the channels near it, not every channel of the bogie at once. A frame in which at
 least ``min_fraction`` of a bogie's fitted channels jump by more than ``jump_factor`` x their
-running typical change (an EWMA of the mean |Δ| of accepted ticks, time constant ``tau_s``; in the
+running typical change (an EWMA over accepted ticks of |Δ|, time constant ``tau_s``; in the
 first ``warmup_s``: by a tenth of their range) is implausible.
 
 ``saturated``: no running vehicle saturates most of a bogie's sensors in the same tick: at least
@@ -87,8 +87,8 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
                        frame_cols, r_ptr, r_col, r_dat, r_sd, r_bogie, r_mean, counts, out_v, out_valid, flag, work):
     """Check a block (see module docstring), all state in place; returns the frames flagged.
 
-    v (n, n_ch) raw values (NaN = lost), valid (n, n_bus); last (n_ch,) previous tick (NaN after
-    a reset), scale (n_ch,) typical |Δ| (NaN = not learned), seen ticks so far, rng (n_ch,)
+    v (n, n_ch) raw values (NaN = lost), valid (n, n_bus); last (n_ch,) the previous tick's value (NaN where it was
+    lost or its frame blanked, and after a reset), scale (n_ch,) typical |Δ| (NaN = not learned), seen ticks so far, rng (n_ch,)
     sensor ranges; par (P_LEN,) see P_*; fit_cols[fit_ptr[b]:fit_ptr[b+1]] bogie b's fitted
     columns, frame_cols likewise all its columns; residual rows i: (I - H H^+) as CSR
     (r_ptr, r_col, r_dat) over the full columns, r_sd = sqrt(R_cc), r_bogie the bus of the row's
@@ -100,23 +100,23 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     if reset:
         for c in range(n_ch):
             last[c] = np.nan
-    learning = seen < warmup_ticks
     lim = work[:n_ch]
-    ssum = work[n_ch:2 * n_ch]
-    dcur = work[2 * n_ch:3 * n_ch]
+    dcur = work[n_ch:2 * n_ch]
+    rthr = work[2 * n_ch:3 * n_ch]
+    bus_of = work[3 * n_ch:4 * n_ch]  # the bus whose frame carries each column (-1: none)
     for c in range(n_ch):
-        if learning:
-            lim[c] = par[P_WARMFRAC] * rng[c]
-        else:
-            s = scale[c]
-            lim[c] = par[P_JUMP] * (s if (s != s or s > par[P_FLOOR]) else par[P_FLOOR])  # NaN stays NaN
-        if not math.isfinite(lim[c]):
-            lim[c] = np.inf  # an unknown limit: the channel's jump is not counted as known
-        ssum[c] = 0.0
-    cnt = np.zeros(n_ch, np.int64)
+        rthr[c] = 0.99 * rng[c]
+        bus_of[c] = -1.0
+    for b in range(n_bus):
+        for j in range(frame_ptr[b], frame_ptr[b + 1]):
+            bus_of[frame_cols[j]] = b
     minfrac = par[P_MINFRAC]
     thr = par[P_RTHR]
     ralpha = par[P_RALPHA]
+    alpha = 1.0 / par[P_TAU]
+    jump = par[P_JUMP]
+    floor = par[P_FLOOR]
+    warm = par[P_WARMFRAC]
     n_res = r_ptr.shape[0] - 1
     any_block = False
     inf = np.inf
@@ -130,17 +130,22 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
             if fit_cols[j] != fit_cols[j0] + (j - j0):
                 run0[b] = -1
                 break
-    rthr = work[3 * n_ch:4 * n_ch]
-    for c in range(n_ch):
-        rthr[c] = 0.99 * rng[c]
+    # Every step below is per tick, in tick order, with the state (last, scale, seen, r_mean)
+    # carried from tick to tick: the flags and the state after a stream do not depend on how
+    # it is cut into blocks.
     for t in range(n):
-        # |change| from the previous tick (NaN where either is unknown)
-        if t == 0:
+        if seen + t < warmup_ticks:
             for c in range(n_ch):
-                dcur[c] = abs(v[0, c] - last[c])
+                lim[c] = warm * rng[c]
         else:
             for c in range(n_ch):
-                dcur[c] = abs(v[t, c] - v[t - 1, c])
+                s = scale[c]
+                lim[c] = jump * (s if (s != s or s > floor) else floor)  # NaN stays NaN
+        for c in range(n_ch):
+            if not (lim[c] < inf):
+                lim[c] = inf  # an unknown limit: the channel's jump is not counted as known
+            # |change| from the previous tick's accepted value (NaN where either is unknown)
+            dcur[c] = abs(v[t, c] - last[c])
         any_flag = False
         for b in range(n_bus):
             nk = 0
@@ -207,21 +212,17 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
                 any_flag = True
         if any_flag:
             any_block = True
-        else:  # learn the typical change from ticks accepted for every bogie
+        else:  # learn the typical change (an EWMA over ticks) from ticks accepted for every bogie
             for c in range(n_ch):
                 d = dcur[c]
-                fin = d < inf
-                ssum[c] += d if fin else 0.0
-                cnt[c] += fin
-    tau = par[P_TAU]
-    for c in range(n_ch):
-        if cnt[c] > 0:
-            mean = ssum[c] / cnt[c]
-            if not math.isfinite(scale[c]):
-                scale[c] = mean
-            else:
-                a = min(1.0, cnt[c] / tau)
-                scale[c] = (1.0 - a) * scale[c] + a * mean
+                if d < inf:
+                    s = scale[c]
+                    scale[c] = d if s != s else s + alpha * (d - s)
+        # the next tick's reference: this tick's value, NaN where it is lost or its frame blanked
+        # (so the first frame after an outage or an implausible frame is not judged on a stale value)
+        for c in range(n_ch):
+            b = int(bus_of[c])
+            last[c] = np.nan if (b >= 0 and flag[t, b] != 0) else v[t, c]
     total = 0
     if any_block:  # out_v, out_valid are written only when something was flagged
         for t in range(n):
@@ -242,51 +243,48 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
                 for j in range(frame_ptr[b], frame_ptr[b + 1]):
                     out_v[t, frame_cols[j]] = np.nan
                 out_valid[t, b] = False
-    for c in range(n_ch):  # the last finite value of each channel (NaN entries keep the previous one)
-        x = out_v[n - 1, c] if any_block else v[n - 1, c]
-        if math.isfinite(x):
-            last[c] = x
     return total
 
 
 def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng, par, fit_ptr, fit_cols, frame_ptr,
                           frame_cols, r_ptr, r_col, r_dat, r_sd, r_bogie, r_mean, counts, out_v, out_valid):
-    """numpy twin of :func:`plausibility_block` (vectorised over ticks where the kernel loops;
-    the residual offset is sequential by nature)."""
+    """numpy twin of :func:`plausibility_block`, tick by tick (vectorised over channels)."""
     n, n_ch = v.shape
     n_bus = valid.shape[1]
     if reset:
         last[:] = np.nan
-    d = np.abs(np.diff(np.vstack([last[None, :], v]), axis=0))
-    if seen >= warmup_ticks:
-        lim = par[P_JUMP] * np.maximum(scale, par[P_FLOOR])
-    else:
-        lim = par[P_WARMFRAC] * rng
-    with np.errstate(invalid="ignore"):
-        at_range = np.abs(v) >= 0.99 * rng[None, :]
-    flag = np.zeros((n, n_bus), np.int64)
+    bus_of = np.full(n_ch, -1)
     for b in range(n_bus):
-        cols = fit_cols[fit_ptr[b]:fit_ptr[b + 1]]
-        if cols.size == 0:
-            continue
-        db = d[:, cols]
-        known = np.isfinite(db) & np.isfinite(lim[cols])[None, :]
-        big = (db > lim[cols][None, :]) & known
-        nk = known.sum(axis=1)
-        nv = np.isfinite(v[:, cols]).sum(axis=1)
-        flag[:, b] |= np.where((nk >= 2) & (big.sum(axis=1) >= par[P_MINFRAC] * np.maximum(nk, 1)), _JUMP, 0)
-        flag[:, b] |= np.where((nv >= 2) & (at_range[:, cols].sum(axis=1) >= par[P_MINFRAC] * np.maximum(nv, 1)), _SAT, 0)
+        bus_of[frame_cols[frame_ptr[b]:frame_ptr[b + 1]]] = b
     thr = par[P_RTHR]
     n_res = len(r_ptr) - 1
-    if thr > 0 and n_res > 0:
-        res = np.empty((n, n_res))
-        for i in range(n_res):
-            sl = slice(r_ptr[i], r_ptr[i + 1])
-            res[:, i] = v[:, r_col[sl]] @ r_dat[sl]  # NaN where a channel is lost
-        for t in range(n):
+    flag = np.zeros((n, n_bus), np.int64)
+    for t in range(n):
+        with np.errstate(invalid="ignore"):
+            if seen + t >= warmup_ticks:
+                lim = par[P_JUMP] * np.where(np.isnan(scale), np.nan, np.maximum(scale, par[P_FLOOR]))
+            else:
+                lim = par[P_WARMFRAC] * rng
+            lim = np.where(np.isfinite(lim), lim, np.inf)
+            d = np.abs(v[t] - last)
+            at_range = np.abs(v[t]) >= 0.99 * rng
+        for b in range(n_bus):
+            cols = fit_cols[fit_ptr[b]:fit_ptr[b + 1]]
+            if cols.size == 0:
+                continue
+            known = np.isfinite(d[cols]) & np.isfinite(lim[cols])
+            nk = int(known.sum())
+            nbig = int(((d[cols] > lim[cols]) & known).sum())
+            nv = int(np.isfinite(v[t, cols]).sum())
+            if nk >= 2 and nbig >= par[P_MINFRAC] * max(nk, 1):
+                flag[t, b] |= _JUMP
+            if nv >= 2 and int(at_range[cols].sum()) >= par[P_MINFRAC] * max(nv, 1):
+                flag[t, b] |= _SAT
+        if thr > 0 and n_res > 0:
             z = np.full(n_res, -1.0)
             for i in range(n_res):
-                r = res[t, i]
+                sl = slice(r_ptr[i], r_ptr[i + 1])
+                r = float(v[t, r_col[sl]] @ r_dat[sl])  # NaN where a channel is lost
                 if not np.isfinite(r):
                     continue
                 if not np.isfinite(r_mean[i]):
@@ -298,18 +296,14 @@ def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng,
             i = int(np.argmax(z))
             if z[i] > thr:
                 flag[t, r_bogie[i]] |= _RESID
-    good = ~(flag != 0).any(axis=1)
-    if good.any():
-        with np.errstate(invalid="ignore"):
-            dd = np.where(good[:, None] & np.isfinite(d), d, np.nan)
-            cnt = np.isfinite(dd).sum(axis=0)
-            mean = np.where(cnt > 0, np.nansum(dd, axis=0) / np.maximum(cnt, 1), np.nan)
-        a = np.minimum(1.0, cnt / par[P_TAU])
-        upd = cnt > 0
-        fresh = upd & ~np.isfinite(scale)
-        scale[fresh] = mean[fresh]
-        old = upd & ~fresh
-        scale[old] = (1 - a[old]) * scale[old] + a[old] * mean[old]
+        if not flag[t].any():
+            fin = np.isfinite(d)
+            fresh = fin & np.isnan(scale)
+            old = fin & ~fresh
+            scale[fresh] = d[fresh]
+            scale[old] = scale[old] + (1.0 / par[P_TAU]) * (d[old] - scale[old])
+        blank = (bus_of >= 0) & (flag[t, np.maximum(bus_of, 0)] != 0)
+        last[:] = np.where(blank, np.nan, v[t])
     out_v[...] = v
     out_valid[...] = valid
     for b in range(n_bus):
@@ -320,8 +314,6 @@ def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng,
         if rows.size:
             out_v[np.ix_(rows, frame_cols[frame_ptr[b]:frame_ptr[b + 1]])] = np.nan
             out_valid[rows, b] = False
-    ok = np.isfinite(out_v[-1])
-    last[ok] = out_v[-1][ok]
     return int(np.count_nonzero(flag))
 
 

@@ -128,256 +128,143 @@ TBUF_LD = CHUNK + 8  # tbuf row length: not a power of two, so a tick's column o
 TBUF_ROWS_EXTRA = 9  # tbuf rows besides the x rows padded to a multiple of 4: e, w, c, c y, w e, 4 scratch
 
 
-@njit(cache=True, fastmath={"reassoc", "contract"})
+@njit(cache=True)
 def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, theta_ref, g, stats, cw, tbuf):
-    """Add ticks [start, stop) (k of them used) to J, Jsnap, b, g and the batch sums.
+    """Add ticks [start, stop) (k of them used: w > 0) to J, Jsnap, b, g and the batch sums.
 
-    The used ticks are copied in chunks of up to CHUNK into a transposed buffer (tbuf rows
-    0..n-1: x, zero rows up to npad = n rounded up to 4, then TBUF_ROWS_EXTRA rows of per-tick
-    vectors), so that every sum over ticks is a long, vectorised inner loop: J += sum_i c_i x_i
-    x_i^T runs as 4 x 4 tiles of dot products over ticks (16 sums per pass, 8 loads for 16
-    multiply-adds, upper-triangle tiles only), and b, g and the residuals are done four rows
-    per pass. fastmath here only allows re-association of these sums (no NaN/inf assumptions).
+    Tick by tick, in tick order, each state entry gets the recursion of the module docstring:
+
+        e = y - x^T theta_ref                  (sum over rows in row order)
+        J <- lam J [+ (1 - lam) J0] + (w x) x^T     b <- lam b [+ (1 - lam) J0 theta0] + (w y) x
+        g <- g + (w e) x                       SW <- lam SW + w,  B_W += w,  B_E2 += (w e) e
+
+    with the same operation order whatever the ticks before and after, and no re-association
+    (no fastmath): the state after a stream is the same to the bit however it was cut into calls,
+    on any CPU and vector width. For lam = 1 four ticks go through each entry of J in one pass
+    (the entry is loaded once; its four additions are still made one after the other, so the
+    result is that of four single-tick passes). ``cw`` and ``tbuf`` are unused workspaces kept in
+    the signature of the packed layout.
     """
     n = X.shape[1]
     lam = cfg[C_LAM]
-    # per-tick discount: tick i keeps weight w_i * lam^(number of used ticks after it)
-    scale = 1.0
-    if lam == 1.0:
-        for i in range(start, stop):
-            wi = w[i]
-            cw[i] = wi if wi > 0.0 else 0.0
-    else:
-        for i in range(stop - 1, start - 1, -1):
-            wi = w[i]
-            if wi > 0.0:
-                cw[i] = wi * scale
-                scale *= lam
-            else:
-                cw[i] = 0.0
-    lamk = scale
-    if lamk != 1.0:
-        # J <- lam^k J + (1 - lam^k) J0 (regularised); the same for Jsnap, so that
-        # J - Jsnap stays the discounted data of the current batch
-        for r in range(n):
-            for q in range(r, n):
-                J[r, q] *= lamk
-                Jsnap[r, q] *= lamk
-            b[r] *= lamk
-        if cfg[C_REG] != 0.0:
-            for r in range(n):
-                J[r, r] += (1.0 - lamk) * prior_info[r]
-                Jsnap[r, r] += (1.0 - lamk) * prior_info[r]
-                b[r] += (1.0 - lamk) * prior_b[r]
-        else:
-            stats[PRIOR_W] *= lamk
-    sw = stats[SW] * lamk
+    reg = cfg[C_REG] != 0.0
+    sw = stats[SW]
     be2 = stats[B_E2]
     bw = stats[B_W]
-    npad = ((n + 3) // 4) * 4  # rows n..npad-1 of tbuf stay zero
-    ev = tbuf[npad]  # y, then the residual e = y - x theta_ref
-    wv = tbuf[npad + 1]  # w
-    cv = tbuf[npad + 2]  # c = discounted w
-    cy = tbuf[npad + 3]  # c y
-    we = tbuf[npad + 4]  # w e
-    a0 = tbuf[npad + 5]  # c x_r for the four rows of a tile row
-    a1 = tbuf[npad + 6]
-    a2 = tbuf[npad + 7]
-    a3 = tbuf[npad + 8]
+    prior_w = stats[PRIOR_W]
     i = start
-    all_used = k == stop - start
-    while i < stop:
-        # gather up to CHUNK used ticks
-        m = 0
-        if all_used:  # the usual block: plain copies, four ticks per pass over the rows
-            m = min(CHUNK, stop - i)
-            for j0 in range(0, m - 3, 4):
-                x0 = X[i + j0]
-                x1 = X[i + j0 + 1]
-                x2 = X[i + j0 + 2]
-                x3 = X[i + j0 + 3]
-                for r in range(n):
-                    row = tbuf[r]
-                    row[j0] = x0[r]
-                    row[j0 + 1] = x1[r]
-                    row[j0 + 2] = x2[r]
-                    row[j0 + 3] = x3[r]
-            for j in range(m - m % 4, m):
-                for r in range(n):
-                    tbuf[r, j] = X[i + j, r]
-            for j in range(m):
-                ev[j] = Y[i + j]
-                wv[j] = w[i + j]
-                cv[j] = cw[i + j]
-            i += m
-        while i < stop and m < CHUNK:
-            c = cw[i]
-            if c != 0.0:
-                for r in range(n):
-                    tbuf[r, m] = X[i, r]
-                ev[m] = Y[i]
-                wv[m] = w[i]
-                cv[m] = c
-                m += 1
-            i += 1
-        if m == 0:
-            continue
-        for j in range(m):
-            cy[j] = cv[j] * ev[j]
-        # residuals e = y - X theta_ref, four rows per pass (padding rows are zero)
-        for r in range(0, npad, 4):
-            t0 = theta_ref[r]
-            t1 = theta_ref[r + 1] if r + 1 < n else 0.0
-            t2 = theta_ref[r + 2] if r + 2 < n else 0.0
-            t3 = theta_ref[r + 3] if r + 3 < n else 0.0
-            x0 = tbuf[r]
-            x1 = tbuf[r + 1]
-            x2 = tbuf[r + 2]
-            x3 = tbuf[r + 3]
-            for j in range(m):
-                ev[j] -= x0[j] * t0 + x1[j] * t1 + x2[j] * t2 + x3[j] * t3
-        for j in range(m):
-            e = ev[j]
-            wj = wv[j]
-            sw += cv[j]
-            bw += wj
-            be2 += wj * e * e
-            we[j] = wj * e
-        for r in range(0, npad, 4):
-            x0 = tbuf[r]
-            x1 = tbuf[r + 1]
-            x2 = tbuf[r + 2]
-            x3 = tbuf[r + 3]
-            # tile row r..r+3: c x_r, and b += sum c y x, g += sum w e x
-            sb0 = 0.0
-            sb1 = 0.0
-            sb2 = 0.0
-            sb3 = 0.0
-            sg0 = 0.0
-            sg1 = 0.0
-            sg2 = 0.0
-            sg3 = 0.0
-            for j in range(m):
-                c = cv[j]
-                u = cy[j]
-                v = we[j]
-                y0 = x0[j]
-                y1 = x1[j]
-                y2 = x2[j]
-                y3 = x3[j]
-                a0[j] = c * y0
-                a1[j] = c * y1
-                a2[j] = c * y2
-                a3[j] = c * y3
-                sb0 += u * y0
-                sb1 += u * y1
-                sb2 += u * y2
-                sb3 += u * y3
-                sg0 += v * y0
-                sg1 += v * y1
-                sg2 += v * y2
-                sg3 += v * y3
-            b[r] += sb0
-            g[r] += sg0
-            if r + 1 < n:
-                b[r + 1] += sb1
-                g[r + 1] += sg1
-            if r + 2 < n:
-                b[r + 2] += sb2
-                g[r + 2] += sg2
-            if r + 3 < n:
-                b[r + 3] += sb3
-                g[r + 3] += sg3
-            # J[r..r+3, q..q+3] += sum c x_r x_q^T, upper-triangle tiles (q >= r)
-            for q in range(r, npad, 4):
-                v0 = tbuf[q]
-                v1 = tbuf[q + 1]
-                v2 = tbuf[q + 2]
-                v3 = tbuf[q + 3]
-                s00 = 0.0
-                s01 = 0.0
-                s02 = 0.0
-                s03 = 0.0
-                s10 = 0.0
-                s11 = 0.0
-                s12 = 0.0
-                s13 = 0.0
-                s20 = 0.0
-                s21 = 0.0
-                s22 = 0.0
-                s23 = 0.0
-                s30 = 0.0
-                s31 = 0.0
-                s32 = 0.0
-                s33 = 0.0
-                for j in range(m):
-                    p0 = a0[j]
-                    p1 = a1[j]
-                    p2 = a2[j]
-                    p3 = a3[j]
-                    z0 = v0[j]
-                    z1 = v1[j]
-                    z2 = v2[j]
-                    z3 = v3[j]
-                    s00 += p0 * z0
-                    s01 += p0 * z1
-                    s02 += p0 * z2
-                    s03 += p0 * z3
-                    s10 += p1 * z0
-                    s11 += p1 * z1
-                    s12 += p1 * z2
-                    s13 += p1 * z3
-                    s20 += p2 * z0
-                    s21 += p2 * z1
-                    s22 += p2 * z2
-                    s23 += p2 * z3
-                    s30 += p3 * z0
-                    s31 += p3 * z1
-                    s32 += p3 * z2
-                    s33 += p3 * z3
-                if q > r and q + 3 < n:  # an off-diagonal tile inside J: all 16
-                    J[r, q] += s00
-                    J[r, q + 1] += s01
-                    J[r, q + 2] += s02
-                    J[r, q + 3] += s03
-                    J[r + 1, q] += s10
-                    J[r + 1, q + 1] += s11
-                    J[r + 1, q + 2] += s12
-                    J[r + 1, q + 3] += s13
-                    J[r + 2, q] += s20
-                    J[r + 2, q + 1] += s21
-                    J[r + 2, q + 2] += s22
-                    J[r + 2, q + 3] += s23
-                    J[r + 3, q] += s30
-                    J[r + 3, q + 1] += s31
-                    J[r + 3, q + 2] += s32
-                    J[r + 3, q + 3] += s33
-                else:  # a diagonal tile or one crossing the padding: entries with r' <= q' < n
-                    _tile_add(J, n, r, q, 0, s00, s01, s02, s03)
-                    _tile_add(J, n, r, q, 1, s10, s11, s12, s13)
-                    _tile_add(J, n, r, q, 2, s20, s21, s22, s23)
-                    _tile_add(J, n, r, q, 3, s30, s31, s32, s33)
+    if lam == 1.0:
+        while i < stop:
+            # the next four used ticks
+            i0 = -1
+            i1 = -1
+            i2 = -1
+            i3 = -1
+            while i < stop and i3 < 0:
+                if w[i] > 0.0:
+                    if i0 < 0:
+                        i0 = i
+                    elif i1 < 0:
+                        i1 = i
+                    elif i2 < 0:
+                        i2 = i
+                    else:
+                        i3 = i
+                i += 1
+            if i3 < 0:  # fewer than four left: one at a time
+                for j in (i0, i1, i2):
+                    if j >= 0:
+                        sw, be2, bw, prior_w = _tick(X[j], Y[j], w[j], 1.0, reg, prior_info, prior_b, J, Jsnap, b,
+                                                     theta_ref, g, sw, be2, bw, prior_w)
+                continue
+            x0 = X[i0]
+            x1 = X[i1]
+            x2 = X[i2]
+            x3 = X[i3]
+            w0 = w[i0]
+            w1 = w[i1]
+            w2 = w[i2]
+            w3 = w[i3]
+            e0 = Y[i0]
+            e1 = Y[i1]
+            e2 = Y[i2]
+            e3 = Y[i3]
+            for r in range(n):  # four independent chains, each in row order
+                t = theta_ref[r]
+                e0 -= x0[r] * t
+                e1 -= x1[r] * t
+                e2 -= x2[r] * t
+                e3 -= x3[r] * t
+            for wj, ej in ((w0, e0), (w1, e1), (w2, e2), (w3, e3)):
+                sw = sw + wj
+                bw += wj
+                be2 += (wj * ej) * ej
+            y0 = w0 * Y[i0]
+            y1 = w1 * Y[i1]
+            y2 = w2 * Y[i2]
+            y3 = w3 * Y[i3]
+            v0 = w0 * e0
+            v1 = w1 * e1
+            v2 = w2 * e2
+            v3 = w3 * e3
+            for r in range(n):
+                a0 = w0 * x0[r]
+                a1 = w1 * x1[r]
+                a2 = w2 * x2[r]
+                a3 = w3 * x3[r]
+                Jr = J[r]
+                for q in range(r, n):
+                    Jr[q] = (((Jr[q] + a0 * x0[q]) + a1 * x1[q]) + a2 * x2[q]) + a3 * x3[q]
+                b[r] = (((b[r] + y0 * x0[r]) + y1 * x1[r]) + y2 * x2[r]) + y3 * x3[r]
+                g[r] = (((g[r] + v0 * x0[r]) + v1 * x1[r]) + v2 * x2[r]) + v3 * x3[r]
+    else:
+        for j in range(start, stop):
+            if w[j] > 0.0:
+                sw, be2, bw, prior_w = _tick(X[j], Y[j], w[j], lam, reg, prior_info, prior_b, J, Jsnap, b,
+                                             theta_ref, g, sw, be2, bw, prior_w)
     stats[SW] = sw
     stats[B_E2] = be2
     stats[B_W] = bw
+    stats[PRIOR_W] = prior_w
     stats[FILL] += k
     stats[N_USED] += k
 
 
 @njit(cache=True, inline="always")
-def _tile_add(J, n, r, q, a, s0, s1, s2, s3):
-    """J[r + a, q + c] += s_c for the entries of the upper triangle inside J."""
-    ra = r + a
-    if ra >= n:
-        return
-    if q >= ra and q < n:
-        J[ra, q] += s0
-    if q + 1 >= ra and q + 1 < n:
-        J[ra, q + 1] += s1
-    if q + 2 >= ra and q + 2 < n:
-        J[ra, q + 2] += s2
-    if q + 3 >= ra and q + 3 < n:
-        J[ra, q + 3] += s3
+def _tick(x, y, wt, lam, reg, prior_info, prior_b, J, Jsnap, b, theta_ref, g, sw, be2, bw, prior_w):
+    """One used tick of :func:`_segment` (any lam); returns the updated scalar sums."""
+    n = x.shape[0]
+    e = y
+    for r in range(n):
+        e -= x[r] * theta_ref[r]
+    yw = wt * y
+    ew = wt * e
+    if lam != 1.0:
+        c = 1.0 - lam
+        for r in range(n):
+            Jr = J[r]
+            Sr = Jsnap[r]
+            for q in range(r, n):
+                Jr[q] *= lam
+                Sr[q] *= lam
+            b[r] *= lam
+            if reg:
+                Jr[r] += c * prior_info[r]
+                Sr[r] += c * prior_info[r]
+                b[r] += c * prior_b[r]
+        if not reg:
+            prior_w *= lam
+    for r in range(n):
+        a = wt * x[r]
+        Jr = J[r]
+        for q in range(r, n):
+            Jr[q] = Jr[q] + a * x[q]
+        b[r] = b[r] + yw * x[r]
+        g[r] = g[r] + ew * x[r]
+    sw = lam * sw + wt
+    bw += wt
+    be2 += ew * e
+    return sw, be2, bw, prior_w
 
 
 @njit(cache=True)
