@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import core_kernel as ck
+from ._blas import single_threaded_blas
 from .daemon_settings import short_gap_s
 from .dsp import MotionChain
 from .estimation.rls import (CFG_LEN, F_P_OK, F_WHITE, N_USED, S_MAT, S_N, S_OFF, S_VEC, S_WANT, RecursiveLeastSquares,
@@ -145,6 +146,10 @@ class MonitoringCore:
     """See the module docstring. ``source``: ``"channels"`` (sensors) or ``"motions"`` (truth)."""
 
     def __init__(self, config, source: str = "channels", baseline: dict | None = None, fused: bool = True):
+        with single_threaded_blas():  # the geometry's matrices must not depend on BLAS's thread split
+            self._build(config, source, baseline, fused)
+
+    def _build(self, config, source: str, baseline: dict | None, fused: bool) -> None:
         """``baseline``: reference values {"<bogie>.<module>.<name>": value} replacing Table 1
         (default: read from ``reference.baseline_file`` when the config names one). ``fused``:
         run channel blocks through the one-call kernel of :mod:`locomon_edge.core_kernel`

@@ -525,7 +525,7 @@ def rls_update_block_py(X, Y, w, cfg, prior_info, prior_b, sigma_xx, sigma_xy, s
     return used
 
 
-@njit(cache=True, fastmath={"reassoc", "contract"})
+@njit(cache=True)
 def _chol_equilibrated(J, dvec, shift, sigma_xx, U, piv, min_pivot):
     """Cholesky U^T U = D (J - shift Sigma) D, D = diag(dvec), U upper triangular (stored in the
     upper triangle of U; its strict lower triangle is never touched and stays zero).
@@ -592,7 +592,7 @@ def _chol_equilibrated(J, dvec, shift, sigma_xx, U, piv, min_pivot):
     return clipped
 
 
-@njit(cache=True, fastmath={"reassoc", "contract"})
+@njit(cache=True)
 def _solve(J, b, theta, L, dvec, piv, stats, sigma_xx, sigma_xy, use_bc, min_pivot, bc_min_ratio, work):
     """theta = (J - alpha SW Sigma_xx)^-1 (b - alpha SW sigma_xy) by equilibrated Cholesky.
 
