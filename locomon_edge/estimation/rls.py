@@ -153,60 +153,62 @@ def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, the
     bw = stats[B_W]
     prior_w = stats[PRIOR_W]
     i = start
-    if lam == 1.0:
-        while i < stop:
-            # the next four used ticks
-            i0 = -1
-            i1 = -1
-            i2 = -1
-            i3 = -1
-            while i < stop and i3 < 0:
-                if w[i] > 0.0:
-                    if i0 < 0:
-                        i0 = i
-                    elif i1 < 0:
-                        i1 = i
-                    elif i2 < 0:
-                        i2 = i
-                    else:
-                        i3 = i
-                i += 1
-            if i3 < 0:  # fewer than four left: one at a time
-                for j in (i0, i1, i2):
-                    if j >= 0:
-                        sw, be2, bw, prior_w = _tick(X[j], Y[j], w[j], 1.0, reg, prior_info, prior_b, J, Jsnap, b,
-                                                     theta_ref, g, sw, be2, bw, prior_w)
-                continue
-            x0 = X[i0]
-            x1 = X[i1]
-            x2 = X[i2]
-            x3 = X[i3]
-            w0 = w[i0]
-            w1 = w[i1]
-            w2 = w[i2]
-            w3 = w[i3]
-            e0 = Y[i0]
-            e1 = Y[i1]
-            e2 = Y[i2]
-            e3 = Y[i3]
-            for r in range(n):  # four independent chains, each in row order
-                t = theta_ref[r]
-                e0 -= x0[r] * t
-                e1 -= x1[r] * t
-                e2 -= x2[r] * t
-                e3 -= x3[r] * t
-            for wj, ej in ((w0, e0), (w1, e1), (w2, e2), (w3, e3)):
-                sw = sw + wj
-                bw += wj
-                be2 += (wj * ej) * ej
-            y0 = w0 * Y[i0]
-            y1 = w1 * Y[i1]
-            y2 = w2 * Y[i2]
-            y3 = w3 * Y[i3]
-            v0 = w0 * e0
-            v1 = w1 * e1
-            v2 = w2 * e2
-            v3 = w3 * e3
+    while i < stop:
+        # the next four used ticks
+        i0 = -1
+        i1 = -1
+        i2 = -1
+        i3 = -1
+        while i < stop and i3 < 0:
+            if w[i] > 0.0:
+                if i0 < 0:
+                    i0 = i
+                elif i1 < 0:
+                    i1 = i
+                elif i2 < 0:
+                    i2 = i
+                else:
+                    i3 = i
+            i += 1
+        if i3 < 0:  # fewer than four left: one at a time
+            for j in (i0, i1, i2):
+                if j >= 0:
+                    sw, be2, bw, prior_w = _tick(X[j], Y[j], w[j], lam, reg, prior_info, prior_b, J, Jsnap, b,
+                                                 theta_ref, g, sw, be2, bw, prior_w)
+            continue
+        x0 = X[i0]
+        x1 = X[i1]
+        x2 = X[i2]
+        x3 = X[i3]
+        w0 = w[i0]
+        w1 = w[i1]
+        w2 = w[i2]
+        w3 = w[i3]
+        e0 = Y[i0]
+        e1 = Y[i1]
+        e2 = Y[i2]
+        e3 = Y[i3]
+        for r in range(n):  # four independent chains, each in row order
+            t = theta_ref[r]
+            e0 -= x0[r] * t
+            e1 -= x1[r] * t
+            e2 -= x2[r] * t
+            e3 -= x3[r] * t
+        for wj, ej in ((w0, e0), (w1, e1), (w2, e2), (w3, e3)):
+            sw = lam * sw + wj
+            bw += wj
+            be2 += (wj * ej) * ej
+            if not reg:
+                prior_w *= lam
+        y0 = w0 * Y[i0]
+        y1 = w1 * Y[i1]
+        y2 = w2 * Y[i2]
+        y3 = w3 * Y[i3]
+        v0 = w0 * e0
+        v1 = w1 * e1
+        v2 = w2 * e2
+        v3 = w3 * e3
+        if lam == 1.0:
             for r in range(n):
                 a0 = w0 * x0[r]
                 a1 = w1 * x1[r]
@@ -217,11 +219,41 @@ def _segment(X, Y, w, start, stop, k, cfg, prior_info, prior_b, J, Jsnap, b, the
                     Jr[q] = (((Jr[q] + a0 * x0[q]) + a1 * x1[q]) + a2 * x2[q]) + a3 * x3[q]
                 b[r] = (((b[r] + y0 * x0[r]) + y1 * x1[r]) + y2 * x2[r]) + y3 * x3[r]
                 g[r] = (((g[r] + v0 * x0[r]) + v1 * x1[r]) + v2 * x2[r]) + v3 * x3[r]
-    else:
-        for j in range(start, stop):
-            if w[j] > 0.0:
-                sw, be2, bw, prior_w = _tick(X[j], Y[j], w[j], lam, reg, prior_info, prior_b, J, Jsnap, b,
-                                             theta_ref, g, sw, be2, bw, prior_w)
+        else:  # per tick: lam J [+ (1 - lam) J0 on the diagonal], then + (w x) x^T, as _tick
+            c = 1.0 - lam
+            for r in range(n):
+                a0 = w0 * x0[r]
+                a1 = w1 * x1[r]
+                a2 = w2 * x2[r]
+                a3 = w3 * x3[r]
+                Jr = J[r]
+                Sr = Jsnap[r]
+                pj = c * prior_info[r] if reg else 0.0
+                pb = c * prior_b[r] if reg else 0.0
+                d = Jr[r]
+                sd = Sr[r]
+                bb = b[r]
+                if reg:
+                    d = (lam * d + pj) + a0 * x0[r]
+                    d = (lam * d + pj) + a1 * x1[r]
+                    d = (lam * d + pj) + a2 * x2[r]
+                    d = (lam * d + pj) + a3 * x3[r]
+                    sd = lam * (lam * (lam * (lam * sd + pj) + pj) + pj) + pj
+                    bb = (lam * bb + pb) + y0 * x0[r]
+                    bb = (lam * bb + pb) + y1 * x1[r]
+                    bb = (lam * bb + pb) + y2 * x2[r]
+                    bb = (lam * bb + pb) + y3 * x3[r]
+                else:
+                    d = lam * (lam * (lam * (lam * d + a0 * x0[r]) + a1 * x1[r]) + a2 * x2[r]) + a3 * x3[r]
+                    sd = lam * (lam * (lam * (lam * sd)))
+                    bb = lam * (lam * (lam * (lam * bb + y0 * x0[r]) + y1 * x1[r]) + y2 * x2[r]) + y3 * x3[r]
+                Jr[r] = d
+                Sr[r] = sd
+                b[r] = bb
+                for q in range(r + 1, n):
+                    Jr[q] = lam * (lam * (lam * (lam * Jr[q] + a0 * x0[q]) + a1 * x1[q]) + a2 * x2[q]) + a3 * x3[q]
+                    Sr[q] = lam * (lam * (lam * (lam * Sr[q])))
+                g[r] = (((g[r] + v0 * x0[r]) + v1 * x1[r]) + v2 * x2[r]) + v3 * x3[r]
     stats[SW] = sw
     stats[B_E2] = be2
     stats[B_W] = bw
