@@ -87,8 +87,8 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
                        frame_cols, r_ptr, r_col, r_dat, r_sd, r_bogie, r_mean, counts, out_v, out_valid, flag, work):
     """Check a block (see module docstring), all state in place; returns the frames flagged.
 
-    v (n, n_ch) raw values (NaN = lost), valid (n, n_bus); last (n_ch,) the previous tick's value (NaN where it was
-    lost or its frame blanked, and after a reset), scale (n_ch,) typical |Δ| (NaN = not learned), seen ticks so far, rng (n_ch,)
+    v (n, n_ch) raw values (NaN = lost), valid (n, n_bus); last (n_ch,) the previous tick's raw value (NaN where it was
+    lost, and after a reset), scale (n_ch,) typical |Δ| (NaN = not learned), seen ticks so far, rng (n_ch,)
     sensor ranges; par (P_LEN,) see P_*; fit_cols[fit_ptr[b]:fit_ptr[b+1]] bogie b's fitted
     columns, frame_cols likewise all its columns; residual rows i: (I - H H^+) as CSR
     (r_ptr, r_col, r_dat) over the full columns, r_sd = sqrt(R_cc), r_bogie the bus of the row's
@@ -103,13 +103,8 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     lim = work[:n_ch]
     dcur = work[n_ch:2 * n_ch]
     rthr = work[2 * n_ch:3 * n_ch]
-    bus_of = work[3 * n_ch:4 * n_ch]  # the bus whose frame carries each column (-1: none)
     for c in range(n_ch):
         rthr[c] = 0.99 * rng[c]
-        bus_of[c] = -1.0
-    for b in range(n_bus):
-        for j in range(frame_ptr[b], frame_ptr[b + 1]):
-            bus_of[frame_cols[j]] = b
     minfrac = par[P_MINFRAC]
     thr = par[P_RTHR]
     ralpha = par[P_RALPHA]
@@ -218,11 +213,11 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
                 if d < inf:
                     s = scale[c]
                     scale[c] = d if s != s else s + alpha * (d - s)
-        # the next tick's reference: this tick's value, NaN where it is lost or its frame blanked
-        # (so the first frame after an outage or an implausible frame is not judged on a stale value)
+        # the next tick's reference: this tick's raw value (NaN where it is lost, so the first
+        # frame after an outage is not judged on a stale value; a frame after an implausible one
+        # is judged against it, and jumps back)
         for c in range(n_ch):
-            b = int(bus_of[c])
-            last[c] = np.nan if (b >= 0 and flag[t, b] != 0) else v[t, c]
+            last[c] = v[t, c]
     total = 0
     if any_block:  # out_v, out_valid are written only when something was flagged
         for t in range(n):
@@ -253,9 +248,6 @@ def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng,
     n_bus = valid.shape[1]
     if reset:
         last[:] = np.nan
-    bus_of = np.full(n_ch, -1)
-    for b in range(n_bus):
-        bus_of[frame_cols[frame_ptr[b]:frame_ptr[b + 1]]] = b
     thr = par[P_RTHR]
     n_res = len(r_ptr) - 1
     flag = np.zeros((n, n_bus), np.int64)
@@ -302,8 +294,7 @@ def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng,
             old = fin & ~fresh
             scale[fresh] = d[fresh]
             scale[old] = scale[old] + (1.0 / par[P_TAU]) * (d[old] - scale[old])
-        blank = (bus_of >= 0) & (flag[t, np.maximum(bus_of, 0)] != 0)
-        last[:] = np.where(blank, np.nan, v[t])
+        last[:] = v[t]
     out_v[...] = v
     out_valid[...] = valid
     for b in range(n_bus):

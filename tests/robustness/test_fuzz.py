@@ -83,10 +83,11 @@ def test_implausible_frames_are_counted_and_raise_no_suspension_alarm(kind, conf
         # samples at range); from then on they reach the core as lost and their modules freeze
         assert sum(b["implausible_frames"] for b in caught.values()) > 0
         assert res.sensor_faults and set(res.sensor_faults.values()) == {"saturated"}
-    if kind in ("counter_jump", "duplicate"):  # dropped before the core: nothing changes (to rounding:
-        # the extra frames regroup the valid ones into other batches)
+    if kind in ("counter_jump", "duplicate"):  # dropped before the core: nothing changes, to the bit
+        # (the extra frames regroup the valid ones into other blocks, and the core does not depend on
+        # how its ticks are cut into blocks)
         a, b = strong(clean_run), res.estimate_table()
-        assert max(change_pct(a[k], b[k]) for k in a) < 1e-6
+        assert all(a[k].estimate == b[k].estimate for k in a), [k for k in a if a[k].estimate != b[k].estimate][:5]
     new_suspension = [a for a in res.alarm_keys() if a[1] == "suspension" and a not in clean_run.alarm_keys()]
     assert new_suspension == []
     if kind == "saturated":  # every channel is a confirmed sensor fault: every estimate is frozen
