@@ -93,11 +93,11 @@ def table_blocks(path: Path, vehicle, fs_hz: float, block_ticks: int):
 
 def log_blocks(path: Path, cfg, block_ticks: int):
     """(approximate n_ticks, iterator of TickBlock) from a CAN log through the daemon's path."""
-    from .canlog import iter_frame_batches
-    from .frames import FrameCodec
+    from .frames.dbc import load_codec
+    from .frames.recordings import iter_frame_batches
     from .ticks import TickAssembler
 
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     asm = TickAssembler(codec, cfg.vehicle, cfg.can.sample_rate_hz)
     size = path.stat().st_size
     # rough tick estimate for the progress bar: BLF ~ 60 bytes a frame compressed, text ~ 150

@@ -11,10 +11,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .frames import FrameCodec
+    from .frames.dbc import load_codec
 
     cfg = load_config(args.config)
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     v = cfg.vehicle
     print(f"{cfg.path}: OK (config hash {cfg.config_hash})")
     print(f"  vehicle {v.id}: {v.total_mass_kg / 1000:.1f} t, {len(v.elements)} elements, layout {v.layout!r}")

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .frames import _CRC_TABLE, FrameCodec, Status
+from .frames.codec import CRC_TABLE, FrameCodec, Status
 
 
 @dataclass
@@ -489,7 +489,7 @@ class AssemblerSettings:
 class TickAssembler:
     """Frames of both buses -> :class:`TickBlock` s aligned by the sample counter (pure, no I/O).
 
-    ``push(batch, expected_bogie)`` takes a :class:`~locomon_edge.canlog.FrameBatch` (any mix of
+    ``push(batch, expected_bogie)`` takes a :class:`~locomon_edge.frames.batch.FrameBatch` (any mix of
     buses, arrival order) and returns the blocks that became complete; ``flush()`` emits the
     rest at the end of a recording. ``expected_bogie`` (int array or scalar, -1 = unknown) is
     the bogie each frame's bus carries; a frame of the other bogie there is a ``wrong_bus``.
@@ -522,7 +522,7 @@ class TickAssembler:
         self._scale = np.zeros((nb, self.max_nch))
         for bi, b in enumerate(self.bogies):
             self._scale[bi, : self.ncol[bi]] = codec.layouts[b].scale
-        self._crc_table = _CRC_TABLE.astype(np.int64)
+        self._crc_table = CRC_TABLE.astype(np.int64)
         R = s.ring_ticks
         self.params = np.array([R, s.wait_ticks, s.max_bridge_ticks, s.ahead_confirm_ticks, s.confirm_ticks], np.int64)
         self.istate = np.zeros(5, np.int64)
@@ -623,7 +623,9 @@ class TickAssembler:
         """The assembler the daemon and ``analyze`` both use: gap policy from ``daemon:``
         (``max_bridge_ms``, ``align_wait_ms``), the codec compiled from the config's DBC."""
         if codec is None:
-            codec = FrameCodec.from_dbc(config.can.dbc_path, config.vehicle, config.can.messages)
+            from .frames.dbc import load_codec
+
+            codec = load_codec(config.can.dbc_path, config.vehicle, config.can.messages)
         rate = float(config.can.sample_rate_hz)
         shell = getattr(config, "shell", None)
         bridge_ms, wait_ms, silent_ms = (50.0, 20.0, 1000.0) if shell is None else (
@@ -640,9 +642,9 @@ class TickAssembler:
     # -- compile / warm-up --------------------------------------------------------------
     def warm_up(self) -> None:
         """Compile (or load from the numba cache) the kernels for the frame batches the sources
-        make (:class:`~locomon_edge.canlog.FrameBatch` dtypes, expected bogie as an array or a
+        make (:class:`~locomon_edge.frames.batch.FrameBatch` dtypes, expected bogie as an array or a
         scalar); the state is not changed."""
-        from .canlog import FrameBatch
+        from .frames.batch import FrameBatch
 
         e = FrameBatch.empty()
         self._call_push(e, self._no_exp, -1, 0.0, 0.0)
@@ -652,7 +654,7 @@ class TickAssembler:
 
     # -- main entry points -------------------------------------------------------------------
     def push(self, batch, expected_bogie=-1, arrival: tuple[float, float] | None = None) -> list[TickBlock]:
-        """Add a :class:`~locomon_edge.canlog.FrameBatch`; returns the blocks completed by it.
+        """Add a :class:`~locomon_edge.frames.batch.FrameBatch`; returns the blocks completed by it.
 
         ``arrival`` = (a0, k): frame i arrived at ``a0 + k * timestamp[i]`` on the caller's
         latency clock (replay: its due time; a bus read: (time the reader saw it, 0)); kept per

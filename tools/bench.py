@@ -306,7 +306,7 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500)
     on this shared VM the same work costs several times as much CPU when the process has been off the
     CPU for 10 ms (caches and predictors cold), which is most of the gap between the back-to-back sum
     and ``daemon_cpu_pct``."""
-    from locomon_edge.canlog import iter_frame_batches
+    from locomon_edge.frames import iter_frame_batches
     from locomon_edge.config import load_config
     from locomon_edge.shell.processing import Processing
     from locomon_edge.ticks import TickAssembler
@@ -391,7 +391,7 @@ print(json.dumps({"cpu_s": time.process_time() - t0, "wall_s": time.perf_counter
 
 def short_blf(src: Path, dst: Path, seconds: float) -> Path:
     """The first ``seconds`` of a CAN log, as BLF (analyze's warm-up input)."""
-    from locomon_edge.canlog import FrameBatch, iter_frame_batches, write_frames
+    from locomon_edge.frames import FrameBatch, iter_frame_batches, write_frames
 
     parts, t0 = [], None
     for batch in iter_frame_batches(src, 4096):

@@ -38,10 +38,10 @@ import numpy as np  # noqa: E402
 def make_log(path: Path, n: int) -> Path:
     """A candump log (canplayer format) of n valid FD frames of bogie A on vcan0."""
     from locomon_edge.config import load_config
-    from locomon_edge.frames import FrameCodec
+    from locomon_edge.frames import load_codec
 
     cfg = load_config(ROOT / "config" / "locomon.yaml")
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     bogie = cfg.vehicle.bogies[0].name
     lay = codec.layouts[bogie]
     rng = np.random.default_rng(0)

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from locomon_edge.canlog import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch  # noqa: E402
+from locomon_edge.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch  # noqa: E402
 from locomon_edge.frames import CRC_OFFSET, RAW_FULL_SCALE, RAW_NOT_AVAILABLE, Status, frame_crc  # noqa: E402
 
 REJECT_KINDS = {
@@ -90,7 +90,7 @@ class Chain:
     diagnosis on sample time."""
 
     def __init__(self, cfg, diagnose: bool = True, processing=None):
-        from locomon_edge.canlog import bus_number
+        from locomon_edge.frames import bus_number
         from locomon_edge.shell.processing import Processing
         from locomon_edge.ticks import BlockGrid, TickAssembler
 
@@ -316,7 +316,7 @@ def replace_frames(valid: FrameBatch, kind: str, n: int, rng: np.random.Generato
     """The valid stream with ``n`` frames of an implausible ``kind``: content kinds replace the
     frame in place (a faulty concentrator or an injecting device winning arbitration), duplicates
     follow their original within 20 frames, counter jumps land at random places."""
-    from locomon_edge.canlog import FrameBatch as FB
+    from locomon_edge.frames import FrameBatch as FB
 
     if kind in ("saturated", "absurd", "not_available", "concentrator_fault"):
         idx = np.sort(rng.choice(len(valid), n, replace=False))
@@ -371,16 +371,15 @@ def compare(clean: RunResult, other: RunResult) -> dict:
 def fuzz(recording: Path, n_junk: int, seed: int, cfg=None, implausible_fraction: float = 0.01,
          log=print) -> dict:
     """The full fuzz campaign (see the module docstring); returns the report dict."""
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
     from locomon_edge.config import load_config
 
     cfg = cfg or load_config()
     valid = read_frames(recording)
     rng = np.random.default_rng(seed)
-    from locomon_edge.canlog import bus_number
-    from locomon_edge.frames import FrameCodec
+    from locomon_edge.frames import bus_number, load_codec
 
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     frame_ids = [codec.layouts[b.name].frame_id for b in cfg.vehicle.bogies]
 
     bus_of_id = {fid: bus_number(b.bus) for fid, b in zip(frame_ids, cfg.vehicle.bogies)}

@@ -167,7 +167,7 @@ def run_trials(recording: Path, workdir: Path, kills: int = 3, seed: int = 1, sp
     logs.mkdir(exist_ok=True)
     cfg = config_with_checkpoint_interval(Path(config_dir or ROOT / "config"), workdir / "config", checkpoint_interval_s)
     rep = Report(str(recording), seed, speed, kills)
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
 
     ts = read_frames(recording).timestamp
     length_s = float(ts.max() - ts.min())

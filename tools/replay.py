@@ -20,7 +20,7 @@ def main(log: str, interface: str = "socketcan", channels: list[str] | None = No
          fd: bool = True) -> dict:
     import can
 
-    from locomon_edge.canlog import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, iter_frame_batches
+    from locomon_edge.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, iter_frame_batches
 
     channels = channels or ["vcan0"]
     buses = [can.Bus(interface=interface, channel=ch, fd=fd) for ch in channels]

@@ -80,7 +80,7 @@ class Looper:
 
     def frames(self, first_tick: int, n_ticks: int, t0: float):
         """Frames of ticks [first_tick, first_tick + n_ticks) of the endless stream."""
-        from locomon_edge.canlog import FrameBatch
+        from locomon_edge.frames import FrameBatch
 
         loop, k = divmod(first_tick, self.n_ticks)
         if loop != self.loop:
@@ -97,7 +97,7 @@ class Looper:
 def soak(minutes: float, recording: Path | None = None, log=print, block_ticks: int = 10) -> dict:
     from fuzz_frames import Chain
 
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
     from locomon_edge.config import load_config
 
     cfg = load_config()

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from .. import __version__
-from ..canlog import bus_number
+from ..frames.batch import bus_number
 from ..ticks import BlockGrid, TickAssembler, TickBlock, split_at_diagnosis_instants
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
 from .memory import drop_clean_library_pages

@@ -1,6 +1,6 @@
 """Frame sources of the daemon: SocketCAN buses (event-loop readers) and a recorded log (replay).
 
-Both hand :class:`~locomon_edge.canlog.FrameBatch` es to the same ``handler(batch, expected_bogie)``
+Both hand :class:`~locomon_edge.frames.batch.FrameBatch` es to the same ``handler(batch, expected_bogie)``
 on the loop thread, so live and replay share one path after this module. With ``with_arrival``
 the handler also gets ``arrival = (a0, k)``: frame i arrived at ``a0 + k * timestamp[i]`` on the
 loop's clock (``time.monotonic``), the start of the latency a frame's sample sees: a replayed
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..canlog import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch, bus_number, iter_frame_batches
+from ..frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch, bus_number, iter_frame_batches
 
 log = logging.getLogger(__name__)
 

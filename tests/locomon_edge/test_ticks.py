@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from locomon_edge.canlog import FLAG_ERROR, FrameBatch
+from locomon_edge.frames import FLAG_ERROR, FrameBatch
 from locomon_edge.config import load_config
-from locomon_edge.frames import FrameCodec, Status
+from locomon_edge.frames import Status, load_codec
 from locomon_edge.ticks import AssemblerSettings, TickAssembler, TickBlock
 
 RATE = 1000.0
@@ -16,7 +16,7 @@ RATE = 1000.0
 @pytest.fixture(scope="module")
 def setup():
     cfg = load_config()
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     return cfg, codec
 
 

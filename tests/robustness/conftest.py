@@ -34,7 +34,7 @@ def fault_free(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def fault_free_frames(fault_free):
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
 
     return read_frames(fault_free / "recording.blf")
 

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 import fuzz_frames as F
-from locomon_edge.canlog import bus_number
-from locomon_edge.frames import FrameCodec
+from locomon_edge.frames import bus_number, load_codec
 
 from .conftest import change_pct, strong
 
@@ -20,7 +19,7 @@ N_JUNK = 100_000  # CI; the tool runs 1,000,000
 
 @pytest.fixture(scope="module")
 def ids(config):
-    codec = FrameCodec.from_dbc(config.can.dbc_path, config.vehicle, config.can.messages)
+    codec = load_codec(config.can.dbc_path, config.vehicle, config.can.messages)
     fids = [codec.layouts[b.name].frame_id for b in config.vehicle.bogies]
     bus_of = {f: bus_number(b.bus) for f, b in zip(fids, config.vehicle.bogies)}
     n_ch = max(len(config.vehicle.frame_channels(b.name)) for b in config.vehicle.bogies)

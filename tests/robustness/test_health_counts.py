@@ -22,7 +22,7 @@ def _feed(d, frames, size=512):
 
 
 def _expected(d, batch):
-    from locomon_edge.canlog import bus_number
+    from locomon_edge.frames import bus_number
 
     out = np.full(batch.channel.shape, -1, np.int64)
     for i, b in enumerate(d.vehicle.bogies):
@@ -40,10 +40,9 @@ def six_seconds(fault_free_frames):
 def test_implausible_frames_are_counted_by_reason_in_health(config, tmp_path, six_seconds, kind):
     from fuzz_frames import replace_frames
 
-    from locomon_edge.canlog import bus_number
-    from locomon_edge.frames import FrameCodec
+    from locomon_edge.frames import bus_number, load_codec
 
-    codec = FrameCodec.from_dbc(config.can.dbc_path, config.vehicle, config.can.messages)
+    codec = load_codec(config.can.dbc_path, config.vehicle, config.can.messages)
     frame_ids = [codec.layouts[b.name].frame_id for b in config.vehicle.bogies]
     bus_of_id = {fid: bus_number(b.bus) for fid, b in zip(frame_ids, config.vehicle.bogies)}
     n_ch = max(len(config.vehicle.frame_channels(b.name)) for b in config.vehicle.bogies)
@@ -101,7 +100,7 @@ def test_fuzz_report_says_what_the_implausible_frames_did_by_reason(config, tmp_
     well-formed kind, none for the rejected junk (it never reaches the core)."""
     import fuzz_frames as F
 
-    from locomon_edge.canlog import write_frames
+    from locomon_edge.frames import write_frames
 
     rec = tmp_path / "six.blf"
     write_frames(rec, six_seconds)

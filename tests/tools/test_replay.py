@@ -6,7 +6,7 @@ import can
 import numpy as np
 
 import replay
-from locomon_edge.canlog import FrameBatch, messages_to_batch, read_frames, write_frames
+from locomon_edge.frames import FrameBatch, messages_to_batch, read_frames, write_frames
 
 
 def recording(path, n=200, period_s=0.005):

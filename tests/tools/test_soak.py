@@ -17,7 +17,7 @@ def short_recording(tmp_path_factory):
 
 
 def test_looper_continues_counters_across_loops(short_recording):
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
 
     lo = soak.Looper(read_frames(short_recording), 1000.0)
     n = lo.n_ticks

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from locomon_edge.config import load_config
-from locomon_edge.frames import FrameCodec
+from locomon_edge.frames import load_codec
 
 from . import output
 from .model import DOF_NAMES, Model, build_model, run_block, static_equilibrium
@@ -219,7 +219,7 @@ def channel_values(sens, q, qdd, sf_ref) -> np.ndarray:
 def encode(res: Result) -> None:
     """Frames per bogie from the sensor values: 16-bit wrapping counter, status 0, codec quantises/clips."""
     cfg = res.cfg
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     res.codec = codec
     col = {name: i for i, name in enumerate(res.sensor_names)}
     n = len(res.t)

@@ -26,12 +26,12 @@ def free_port() -> int:
 
 def synthetic_recording(path: Path, seconds: float, seed: int = 0, start_counter: int = 0) -> Path:
     """Both bogies' frames (FrameCodec.encode of broadband + sine accelerations), interleaved."""
-    from locomon_edge.canlog import FrameBatch, write_frames
+    from locomon_edge.frames import FrameBatch, write_frames
     from locomon_edge.config import load_config
-    from locomon_edge.frames import FrameCodec
+    from locomon_edge.frames import load_codec
 
     cfg = load_config()
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
+    codec = load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
     n = int(seconds * cfg.can.sample_rate_hz)
     rng = np.random.default_rng(seed)
     t = np.arange(n) / cfg.can.sample_rate_hz

@@ -14,10 +14,10 @@ import sys
 from locomon_edge.shell.daemon import keep_scipy_out
 assert keep_scipy_out()
 from locomon_edge.config import load_config
-from locomon_edge.frames import FrameCodec
+from locomon_edge.frames import load_codec
 from locomon_edge.shell.runtime import Daemon, Options
 cfg = load_config()
-FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)   # primes the DBC cache (cantools)
+load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)   # primes the DBC cache (cantools)
 for m in [m for m in sys.modules if m == "cantools" or m.startswith("cantools.")]:
     del sys.modules[m]
 sys.modules["cantools"] = None          # from here on an import of cantools fails

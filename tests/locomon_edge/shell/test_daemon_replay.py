@@ -10,7 +10,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from locomon_edge.canlog import iter_frame_batches
+from locomon_edge.frames import iter_frame_batches
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
 from locomon_edge.shell.checkpoint import read_checkpoint
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.slow
 
 
 def direct_run(config, log, batch_size=512, grid_ticks=10):
-    """The daemon's chain without the daemon: canlog -> TickAssembler.from_config -> BlockGrid ->
+    """The daemon's chain without the daemon: iter_frame_batches -> TickAssembler.from_config -> BlockGrid ->
     MonitoringCore, fed in the replay source's batches (so the core sees the same blocks)."""
     asm = TickAssembler.from_config(config)
     grid = BlockGrid(grid_ticks)

@@ -7,7 +7,7 @@ import struct
 
 import numpy as np
 
-from locomon_edge.canlog import FLAG_ERROR, FLAG_EXTENDED
+from locomon_edge.frames import FLAG_ERROR, FLAG_EXTENDED
 from locomon_edge.shell.sources import (
     CAN_EFF_FLAG,
     CAN_ERR_CNT,
@@ -153,7 +153,7 @@ def test_paced_replay_hands_every_frame_once_in_grid_slices_not_before_due(tmp_p
     """Every frame once, in file order; a slice never spans two cells of the 10 ms grid of recorded
     time (even across read batches: read_frames=64 is not a multiple of a cell's 20 frames); a slice
     is handed over no earlier than its last frame is due; bogie index from the bus number."""
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
 
     from .conftest import synthetic_recording
 
@@ -178,7 +178,7 @@ def test_paced_replay_hands_every_frame_once_in_grid_slices_not_before_due(tmp_p
 def test_replay_at_max_speed_and_a_missing_file(tmp_path):
     import pytest
 
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
     from locomon_edge.errors import InputError
 
     from .conftest import synthetic_recording
@@ -259,7 +259,7 @@ def test_replay_arrival_is_each_frames_due_time(tmp_path):
     import asyncio
     import time
 
-    from locomon_edge.canlog import read_frames
+    from locomon_edge.frames import read_frames
     from locomon_edge.shell.sources import ReplaySource
 
     from .conftest import synthetic_recording

@@ -1,19 +1,22 @@
-"""Recorded CAN logs -> numpy frame batches, for every supported container."""
+"""locomon_edge.frames.recordings: recorded CAN logs -> numpy frame batches, for every supported
+container; the suffix -> reader table."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from locomon_edge.canlog import (
-    FLAG_ERROR,
-    FrameBatch,
-    bus_number,
+from locomon_edge.errors import InputError, LocomonError
+from locomon_edge.frames.batch import FLAG_ERROR, FrameBatch, bus_number
+from locomon_edge.frames.blf import BlfReader
+from locomon_edge.frames.recordings import (
+    RECORDING_READERS,
+    PythonCanReader,
     iter_frame_batches,
     read_frames,
+    reader_for,
     write_frames,
 )
-from locomon_edge.errors import InputError
 
 
 def sample_batch(n=25, seed=0) -> FrameBatch:
@@ -85,14 +88,12 @@ def test_bad_inputs_name_the_file(tmp_path):
 
 
 def test_blf_fast_reader_equals_python_can_reader(tmp_path):
-    """.blf goes through locomon_edge.blf; the python-can path stays as the reference (tests/.../test_blf.py)."""
-    from locomon_edge.canlog import iter_frame_batches_python_can
-
+    """.blf goes through the fast reader; python-can's stays as the reference (test_blf.py)."""
     b = sample_batch(300)
     path = tmp_path / "rec.blf"
     write_frames(path, b)
     fast = list(iter_frame_batches(path, 64))
-    ref = list(iter_frame_batches_python_can(path, 64))
+    ref = list(iter_frame_batches(path, 64, reader=PythonCanReader))
     assert [len(x) for x in fast] == [len(x) for x in ref] == [64] * 4 + [44]
     for f in ("timestamp", "channel", "arbitration_id", "is_fd", "dlc", "data", "flags"):
         got, want = getattr(FrameBatch.concat(fast), f), getattr(FrameBatch.concat(ref), f)
@@ -113,13 +114,32 @@ def test_python_can_path_reports_a_bad_line_after_the_frames_before(tmp_path):
     assert sum(len(x) for x in got) == 10
 
 
-def test_environment_selects_the_python_can_blf_reader(tmp_path, monkeypatch):
-
+def test_argument_and_environment_select_the_python_can_blf_reader(tmp_path, monkeypatch):
     path = tmp_path / "rec.blf"
     write_frames(path, sample_batch(10))
     truncated = tmp_path / "cut.blf"
     truncated.write_bytes(path.read_bytes()[:-30])
     with pytest.raises(InputError, match="truncated"):  # only the fast reader notices a truncated file
         list(iter_frame_batches(truncated))
+    assert len(read_frames(truncated, reader=PythonCanReader)) == len(read_frames(path)) - 1
     monkeypatch.setenv("LOCOMON_BLF_READER", "python-can")
+    assert reader_for(truncated) is PythonCanReader
     assert len(read_frames(truncated)) == len(read_frames(path)) - 1
+
+
+def test_each_suffix_has_its_reader():
+    assert RECORDING_READERS == {".blf": BlfReader, ".asc": PythonCanReader, ".log": PythonCanReader}
+    for suffix, reader in RECORDING_READERS.items():
+        assert reader_for(f"rec{suffix}") is reader
+        assert reader_for(f"REC{suffix.upper()}") is reader  # suffixes are matched in lower case
+        assert callable(getattr(reader, "iter_batches", None))
+
+
+def test_unknown_suffix_is_one_error_naming_it_and_the_supported_ones(tmp_path):
+    path = tmp_path / "rec.mf4"
+    path.write_bytes(b"")
+    for call in (lambda: reader_for(path), lambda: list(iter_frame_batches(path))):
+        with pytest.raises(LocomonError) as e:
+            call()
+        assert isinstance(e.value, InputError)
+        assert str(e.value) == f"{path}: unsupported recording type '.mf4'; expected one of ['.blf', '.asc', '.log']"

@@ -1,7 +1,8 @@
-"""A fast reader of Vector BLF recordings into :class:`~locomon_edge.canlog.FrameBatch` es.
+"""A fast reader of Vector BLF recordings into :class:`~locomon_edge.frames.batch.FrameBatch` es.
 
-Output-compatible with python-can's ``can.io.blf.BLFReader`` + ``canlog.messages_to_batch`` (the
-reference, and still the writer), frame for frame and bit for bit, without a Message object per frame:
+The reader registered for ``.blf`` in :mod:`locomon_edge.frames.recordings`. Output-compatible with
+python-can's ``can.io.blf.BLFReader`` + ``recordings.messages_to_batch`` (the reference, and still the
+writer), frame for frame and bit for bit, without a Message object per frame:
 
 * the file is walked object by object exactly as python-can does (file header of its stated size,
   then top-level objects of ``obj_size`` bytes plus ``obj_size % 4`` padding bytes; only
@@ -49,12 +50,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from .errors import InputError
-
-FRAME_DATA_BYTES = 64
-FLAG_ERROR = 0x01  # = canlog.FLAG_* (canlog imports this module lazily)
-FLAG_REMOTE = 0x02
-FLAG_EXTENDED = 0x04
+from ..errors import InputError
+from .batch import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FRAME_DATA_BYTES, FrameBatch
 
 FILE_HEADER_STRUCT = struct.Struct("<4sLBBBBBBBBQQLL8H8H")  # python-can's, 72 bytes
 OBJ_HEADER_BASE_STRUCT = struct.Struct("<4sHHLL")  # signature, header size, version, obj size, type
@@ -269,9 +266,7 @@ class _Rows:
         self.flags = np.empty(cap, np.uint8)
         self.n = 0
 
-    def batch(self, start_s, big_ticks: bool):
-        from .canlog import FrameBatch
-
+    def batch(self, start_s, big_ticks: bool) -> FrameBatch:
         n = self.n
         ts = self.ts[:n]
         if big_ticks:  # python-can: float(Decimal(ticks) * factor) + start, one rounding
@@ -303,9 +298,7 @@ class _Batcher:
             self.parts.append(self.rows.batch(self.start_s, self.counts[STAT_BIG_TICKS] > 0))
             self.have += self.rows.n
 
-    def _join(self):
-        from .canlog import FrameBatch
-
+    def _join(self) -> FrameBatch:
         parts, self.parts, self.have = self.parts, [], 0
         return parts[0] if len(parts) == 1 else FrameBatch.concat(parts)
 
@@ -324,7 +317,8 @@ class _Batcher:
 
 
 class BlfReader:
-    """Iterate the frames of a BLF file in batches; ``stats`` counts what was skipped."""
+    """Iterate the frames of a BLF file in batches; ``stats`` counts what was skipped (a
+    :class:`~locomon_edge.frames.recordings.RecordingReader`)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -342,7 +336,7 @@ class BlfReader:
     def _fail(self, what: str) -> InputError:
         return InputError(f"{self.path}: unreadable recording after the frames read so far: {what}")
 
-    def iter_batches(self, batch_size: int = 4096) -> Iterator:
+    def iter_batches(self, batch_size: int = 4096) -> Iterator[FrameBatch]:
         """Yield FrameBatch es of ``batch_size`` frames (the last may be shorter; never empty)."""
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -439,7 +433,3 @@ class BlfReader:
             if truncated:
                 raise self._fail(f"truncated: {truncated}")
 
-
-def iter_blf_batches(path: str | Path, batch_size: int = 4096) -> Iterator:
-    """The frames of a BLF file in batches of ``batch_size`` (see :class:`BlfReader`)."""
-    return BlfReader(path).iter_batches(batch_size)

@@ -1,6 +1,6 @@
 """The fast BLF reader against python-can's BLFReader (the reference) and against its Python twin.
 
-Files are written by python-can (through ``canlog.write_frames`` or its BLFWriter) or built here byte
+Files are written by python-can (through ``recordings.write_frames`` or its BLFWriter) or built here byte
 by byte (object kinds python-can does not write: 10 us timestamps, header version 2, CAN_MESSAGE2,
 CAN_FD_MESSAGE_64, unknown object types and compression methods, padding, huge tick counts)."""
 
@@ -16,19 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from locomon_edge import blf
-from locomon_edge.canlog import (
-    FLAG_ERROR,
-    FLAG_EXTENDED,
-    FLAG_REMOTE,
-    FrameBatch,
-    iter_frame_batches,
-    iter_frame_batches_python_can,
-    write_frames,
-)
 from locomon_edge.errors import InputError
+from locomon_edge.frames import blf
+from locomon_edge.frames.batch import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch
+from locomon_edge.frames.recordings import PythonCanReader, iter_frame_batches, write_frames
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 FIELDS = ("timestamp", "channel", "arbitration_id", "is_fd", "dlc", "data", "flags")
 
 
@@ -43,10 +36,10 @@ def assert_same(got: FrameBatch, want: FrameBatch) -> None:
 def read_both(path, batch_size=4096):
     """(fast batches, reference batches, fast error, reference error)."""
     out = []
-    for it in (iter_frame_batches, iter_frame_batches_python_can):
+    for reader in (None, PythonCanReader):
         got, err = [], None
         try:
-            for b in it(path, batch_size):
+            for b in iter_frame_batches(path, batch_size, reader=reader):
                 got.append(b)
         except InputError as e:
             err = e
@@ -426,7 +419,7 @@ def test_zero_size_object_and_huge_channel_are_errors_not_a_hang(tmp_path):
 
 
 def test_fast_path_does_not_import_python_can(tmp_path, recording):
-    code = ("import sys; from locomon_edge.canlog import read_frames; b = read_frames(sys.argv[1]); "
+    code = ("import sys; from locomon_edge.frames import read_frames; b = read_frames(sys.argv[1]); "
             "print(len(b), 'can' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code, str(recording)], capture_output=True, text=True, timeout=120,
                          cwd=ROOT)
