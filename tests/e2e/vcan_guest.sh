@@ -59,7 +59,7 @@ PYEOF
 fi
 timeout 120 "$PY" - "$RW/rec/recording.blf" "$RW/rec/slow.log" "$STRETCH" <<'PYEOF'
 import sys
-from locomon_edge.canlog import read_frames, write_frames
+from locomon_edge.frames import read_frames, write_frames
 b = read_frames(sys.argv[1])
 b.timestamp = (b.timestamp - b.timestamp[0]) * float(sys.argv[3])
 write_frames(sys.argv[2], b)
