@@ -90,7 +90,8 @@ def compile_dbc(dbc_path: str | Path, vehicle: Vehicle, messages: dict[str, str]
         if extra:
             problems.append(f"can.messages.{bogie}: {msg_name} has signals no channel uses: {extra}")
         layouts.append(
-            MessageLayout(bogie, msg_name, msg.frame_id, msg.frame_id, tuple(c.name for c in channels), np.array(scales))
+            MessageLayout(bogie, msg_name, msg.frame_id, msg.frame_id, tuple(c.name for c in channels),
+                          np.array(scales))
         )
     if problems:
         raise ConfigError(problems, str(dbc_path))

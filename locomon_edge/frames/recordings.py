@@ -87,8 +87,8 @@ class PythonCanReader:
                     if len(pending) >= batch_size:
                         yield messages_to_batch(pending)
                         pending = []
-            except Exception as e:  # noqa: BLE001  corrupt container (zlib.error, BLFParseError, struct.error), bad line
-                # keep what was read, then say what failed
+            except Exception as e:  # noqa: BLE001  a corrupt container or a bad line
+                # (zlib.error, BLFParseError, struct.error, ...): keep what was read, then say what failed
                 if pending:
                     yield messages_to_batch(pending)
                     pending = []
