@@ -127,7 +127,8 @@ def test_argument_and_environment_select_the_python_can_blf_reader(tmp_path, mon
     assert len(read_frames(truncated)) == len(read_frames(path)) - 1
 
 
-def test_each_suffix_has_its_reader():
+def test_each_suffix_has_its_reader(monkeypatch):
+    monkeypatch.delenv("LOCOMON_BLF_READER", raising=False)
     assert RECORDING_READERS == {".blf": BlfReader, ".asc": PythonCanReader, ".log": PythonCanReader}
     for suffix, reader in RECORDING_READERS.items():
         assert reader_for(f"rec{suffix}") is reader
