@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 
-PAYLOAD_SCHEMA = 1
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="config YAML (default: config/locomon.yaml)")

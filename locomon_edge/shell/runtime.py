@@ -20,6 +20,8 @@ import numpy as np
 from numba import njit
 
 from .. import __version__
+from .. import protocol
+from ..protocol import estimate_dict, implausible_frames
 from ..canlog import bus_number
 from ..ticks import BlockGrid, TickAssembler, TickBlock, split_at_diagnosis_instants
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
@@ -30,8 +32,6 @@ from .sdnotify import Notifier
 
 log = logging.getLogger("locomon_edge.daemon")
 ALARM_PERSIST_TIMEOUT_S = 0.5  # longest an alarm event waits for the outbox's commit before it is published
-
-PAYLOAD_SCHEMA = 1
 
 
 @dataclass
@@ -58,40 +58,6 @@ def clock_synchronised() -> bool | None:
     except (OSError, AttributeError):
         return None
     return None if state < 0 else state != 5  # TIME_ERROR = 5: clock not synchronised
-
-
-def estimate_dict(e) -> dict:
-    return {
-        "bogie": e.bogie, "module": e.module, "name": e.name, "quantity": e.quantity,
-        "elements": list(e.elements), "estimate": _num(e.estimate), "std": _num(e.std),
-        "reference": _num(e.reference), "ratio": _num(e.estimate / e.reference) if e.reference else None,
-        "unit": e.unit, "identifiable": bool(e.identifiable), "settled": bool(e.settled),
-        "frozen": bool(e.frozen), "sample_index": int(e.sample_index),
-    }
-
-
-def _num(x):
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
-def implausible_frames(core) -> dict:
-    """Health: the well-formed frames (valid framing, length, CRC, counter) that the core's
-    plausibility check blanked (:mod:`locomon_edge.plausibility`), next to the assembler's
-    ``bad_frames``: ``total`` (each frame once), ``by_reason`` (summed over the bogies; a frame
-    failing two checks counts under both) and ``by_bogie`` (the check's own per-bogie counts).
-    Zeros and empty dicts for a core without the check (``source="motions"``, a stand-in)."""
-    guard = getattr(core, "plausibility", None)
-    if guard is None:
-        return {"total": 0, "by_reason": {}, "by_bogie": {}}
-    per = {str(b): {str(k): int(v) for k, v in c.items()} for b, c in guard.health().items()}
-    by_reason: dict[str, int] = {}
-    for counts in per.values():
-        for k, v in counts.items():
-            if k != "implausible_frames":
-                by_reason[k] = by_reason.get(k, 0) + v
-    return {"total": sum(c.get("implausible_frames", 0) for c in per.values()), "by_reason": by_reason,
-            "by_bogie": per}
 
 
 @njit(cache=True)
@@ -376,7 +342,7 @@ class Daemon:
         n0 = book.next_sequence
         frm, applied = 0, 0
         while True:
-            page = self.outbox.read_page(frm, None, ("alarm",))
+            page = self.outbox.read_page(frm, None, (protocol.KIND_ALARM,))
             for rec in page["records"]:
                 ev = (rec.get("payload") or {}).get("event") or {}
                 seq = int(ev.get("sequence") or 0)
@@ -412,7 +378,7 @@ class Daemon:
         book = getattr(self.processing.diagnoser, "book", None)
         if book is not None and self.restore_info.get("reason") != "--fresh":
             self._reconcile_alarms(book)
-        last = self.outbox.last_payload("alarm")
+        last = self.outbox.last_payload(protocol.KIND_ALARM)
         if book is None or not last:
             return
         seq = int((last.get("event") or {}).get("sequence") or 0)
@@ -422,8 +388,7 @@ class Daemon:
 
     # -- envelope and time ----------------------------------------------------------------------
     def envelope(self, kind: str, **body) -> dict:
-        return {"schema": PAYLOAD_SCHEMA, "kind": kind, "software_version": __version__,
-                "config_hash": self.cfg.config_hash, "vehicle": self.vid, **body}
+        return protocol.envelope(kind, __version__, self.cfg.config_hash, self.vid, **body)
 
     def utc_of(self, sample_index: int) -> float | None:
         if self._utc_anchor is None:
@@ -510,16 +475,16 @@ class Daemon:
 
     def _publish_event(self, ev) -> None:
         body = ev.to_dict() if hasattr(ev, "to_dict") else dict(ev)
-        payload = self.envelope("alarm_event", event=body, sample_index=self.processing.sample_index,
+        payload = self.envelope(protocol.PAYLOAD_ALARM_EVENT, event=body, sample_index=self.processing.sample_index,
                                 utc=self.utc_of(self.processing.sample_index))
-        seq = self.outbox.append("alarm", "alarms/events", payload, self.processing.sample_index)
+        seq = self.outbox.append(protocol.KIND_ALARM, protocol.ALARM_EVENTS, payload, self.processing.sample_index)
         if self.link is not None:
             # on disk before anyone hears of it: a power cut between the two must not leave the depot
             # with an event the outbox lost (the restarted daemon would raise it again). Alarm events
             # are rare; the wait is one SQLite commit, bounded so a stuck disk cannot stop the cab.
             if not self.outbox.flush(timeout=ALARM_PERSIST_TIMEOUT_S):
                 log.warning("alarm event %d published before the outbox confirmed it (writer slow)", seq)
-            self.link.put("alarms/events", payload)
+            self.link.put(protocol.ALARM_EVENTS, payload)
         if body.get("event") == "raised":
             d = self.shell.daemon
             trig = int(body.get("alarm", {}).get("last_seen", {}).get("sample_index", self.processing.sample_index))
@@ -534,7 +499,7 @@ class Daemon:
             return
         self._last_active_json = text
         if self.link is not None:
-            self.link.put("alarms/active", self.envelope("alarms_active", alarms=active,
+            self.link.put(protocol.ALARMS_ACTIVE, self.envelope(protocol.PAYLOAD_ALARMS_ACTIVE, alarms=active,
                                                          sample_index=self.processing.sample_index))
 
     def _capture_raw(self, force: bool = False) -> None:
@@ -572,8 +537,8 @@ class Daemon:
             groups.setdefault((e.bogie, e.module), []).append(estimate_dict(e))
         common = {"sample_index": si, "utc": self.utc_of(si), "clock_synchronised": self._clock_sync}
         for (bogie, module), items in sorted(groups.items()):
-            self.link.put(f"estimates/{bogie}/{module}",
-                          self.envelope("estimates", bogie=bogie, module=module, estimates=items, **common))
+            self.link.put(protocol.estimates_suffix(bogie, module),
+                          self.envelope(protocol.PAYLOAD_ESTIMATES, bogie=bogie, module=module, estimates=items, **common))
         if groups and self.first_estimate_published_at is None:
             self.first_estimate_published_at = time.monotonic()
             log.info("first estimates published %.3f s after start", self.first_estimate_published_at - self.t_start)
@@ -587,7 +552,7 @@ class Daemon:
             ests = self.processing.estimates()
             if not ests:
                 return
-            self._first_key = f"estimates/{ests[0].bogie}/{ests[0].module}"
+            self._first_key = protocol.estimates_suffix(ests[0].bogie, ests[0].module)
         if self.link.matched(self._first_key):
             self.publish_estimates()
 
@@ -596,7 +561,7 @@ class Daemon:
         if not ests:
             return
         si = self.processing.sample_index
-        self.outbox.append("snapshot", "estimates", self.envelope("snapshot", estimates=ests, sample_index=si,
+        self.outbox.append(protocol.KIND_SNAPSHOT, protocol.ESTIMATES, self.envelope(protocol.PAYLOAD_SNAPSHOT, estimates=ests, sample_index=si,
                                                                   utc=self.utc_of(si)), si)
 
     def health(self) -> dict:
@@ -637,7 +602,7 @@ class Daemon:
         self._frames_since = 0
         self._health_t = now
         self._health_cpu = cpu_s
-        return self.envelope("health", **body)
+        return self.envelope(protocol.PAYLOAD_HEALTH, **body)
 
     async def _every(self, period_s: float, fn, first_delay: float | None = None) -> None:
         await asyncio.sleep(period_s if first_delay is None else first_delay)
@@ -652,7 +617,7 @@ class Daemon:
         for s in self.sources:
             s.check()
         h = self.health()
-        self.link.put("health", h)
+        self.link.put(protocol.HEALTH, h)
         self.notifier.status(f"sample {self.processing.sample_index}, {h['frame_rate_hz']} frames/s, "
                              f"cpu {h['cpu_pct']} %")
 
@@ -691,8 +656,8 @@ class Daemon:
             limit = int(params.get("limit") or self.shell.outbox.page_size)
             kinds = tuple(k for k in (params.get("kind") or "").split(",") if k) or None
             page = self.outbox.read_page(frm, limit, kinds)
-            query.reply(self.link.key("outbox"),
-                        json.dumps(self.envelope("outbox_page", **page), separators=(",", ":")).encode())
+            query.reply(self.link.key(protocol.OUTBOX),
+                        json.dumps(self.envelope(protocol.PAYLOAD_OUTBOX_PAGE, **page), separators=(",", ":")).encode())
         except Exception as e:  # noqa: BLE001 - a bad query gets an error reply, never a crash
             try:
                 query.reply_err(f"bad outbox query: {e}".encode())
@@ -712,7 +677,7 @@ class Daemon:
                 query.reply_err(f"no raw window for alarm {seq}".encode())
             else:
                 meta, data = got
-                query.reply(self.link.key(f"raw/{seq}"), data, attachment=json.dumps(meta).encode())
+                query.reply(self.link.key(protocol.raw_suffix(seq)), data, attachment=json.dumps(meta).encode())
         except Exception as e:  # noqa: BLE001
             try:
                 query.reply_err(f"bad raw query: {e}".encode())
@@ -786,11 +751,11 @@ class Daemon:
         try:
             conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
             self.link = ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop)
-            self.link.declare_queryable("outbox", self._on_outbox_query)
-            self.link.declare_queryable("raw/*", self._on_raw_query)
-            self.link.declare_subscriber("outbox/ack", self._on_outbox_ack)
-            self.link.declare_subscriber("alarms/ack", self._on_alarm_ack)
-            self.link.declare_subscriber("alarms/close", self._on_alarm_close)
+            self.link.declare_queryable(protocol.OUTBOX, self._on_outbox_query)
+            self.link.declare_queryable(protocol.RAW_ANY, self._on_raw_query)
+            self.link.declare_subscriber(protocol.OUTBOX_ACK, self._on_outbox_ack)
+            self.link.declare_subscriber(protocol.ALARM_ACK, self._on_alarm_ack)
+            self.link.declare_subscriber(protocol.ALARM_CLOSE, self._on_alarm_close)
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self.stop_event.set)
             self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
@@ -846,7 +811,7 @@ class Daemon:
             try:
                 if self.link is not None:
                     self.publish_estimates()
-                    self.link.put("health", self.health())
+                    self.link.put(protocol.HEALTH, self.health())
             except Exception:  # noqa: BLE001
                 log.exception("final publish failed")
             try:

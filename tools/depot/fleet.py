@@ -26,7 +26,7 @@ SOFTWARE_VERSION = "fleet-sim"
 def estimate_template(cfg) -> list[dict]:
     """The core's estimate list (as the daemon publishes it) for this config."""
     from locomon_edge.core import MonitoringCore
-    from locomon_edge.shell.runtime import estimate_dict
+    from locomon_edge.protocol import estimate_dict
 
     return [estimate_dict(e) for e in MonitoringCore(cfg).estimates()]
 
