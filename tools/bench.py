@@ -118,10 +118,7 @@ def _note(msg: str) -> None:
     print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from locomon_edge.zsession import free_port  # noqa: E402
 
 
 def shipped_env(**extra) -> dict:

@@ -2,8 +2,9 @@
 subscribers whose callbacks only hand work to the event loop.
 
 Sessions open from a JSON5 file (config/zenoh-vehicle.json5); ``listen`` / ``connect`` lists
-replace its endpoints. Every put uses ``CongestionControl.DROP``: BLOCK would stall ``put()`` for
-up to 5 s on a slow peer and the 1 kHz path with it. Zenoh runs callbacks on its own threads,
+replace its endpoints (:func:`locomon_edge.zsession.zenoh_config`). Every put uses
+``CongestionControl.DROP``: BLOCK would stall ``put()`` for up to 5 s on a slow peer and the
+1 kHz path with it. Zenoh runs callbacks on its own threads,
 which share the GIL with the loop, so they call ``loop.call_soon_threadsafe`` and return.
 Everything declared is undeclared in :meth:`close` (a declared callback subscriber can hang the
 process at exit otherwise).
@@ -13,33 +14,10 @@ from __future__ import annotations
 
 import json
 import logging
-from pathlib import Path
+
+from ..zsession import loopback_config, zenoh_config  # noqa: F401 - the daemon's and the demo's configs
 
 log = logging.getLogger(__name__)
-
-
-def zenoh_config(config_file: str | Path, listen: list[str] | None = None, connect: list[str] | None = None):
-    import zenoh
-
-    conf = zenoh.Config.from_file(str(config_file))
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
-
-
-def loopback_config(listen: list[str] | None = None, connect: list[str] | None = None):
-    """A session config for tests and tools: peer, no multicast scouting, no gossip, explicit endpoints."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
-    return conf
 
 
 class ZenohLink:

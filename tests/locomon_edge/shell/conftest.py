@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -15,13 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from locomon_edge.zsession import free_port  # noqa: F401 - the tests import it from here
+
 ROOT = Path(__file__).resolve().parents[3]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def synthetic_recording(path: Path, seconds: float, seed: int = 0, start_counter: int = 0) -> Path:
