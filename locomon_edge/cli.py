@@ -1,9 +1,10 @@
-"""The ``locomon-edge`` command: ``run``, ``demo``, ``analyze``, ``check-config``.
+"""The ``locomon-edge`` command: ``run``, ``demo``, ``analyze``, ``check-config``, ``cab``, ``depot``.
 
 Each command lives in its own module exposing ``add_arguments(parser)`` and
 ``main(args) -> int``. Command modules must be light to import (argparse only at module
 level; numba, zenoh, can imported inside ``main``), so that ``check-config`` never loads
-numba and the daemon never loads the offline tools.
+numba and the daemon never loads the offline tools. A command whose optional dependency (an
+extra such as ``[ground]``) is not installed says which one and how to install it.
 Every LocomonError (bad config, bad input) ends with one clear message and exit status 1.
 """
 
@@ -28,7 +29,19 @@ COMMANDS = {
     "demo": ("locomon_edge.shell.demo", "run the daemon on the bundled recording and show its output"),
     "analyze": ("locomon_edge.analyze", "estimate suspension parameters offline from a recording"),
     "check-config": ("locomon_edge.check_config", "validate a configuration file and its DBC"),
+    "cab": ("locomon_edge.cab.cli", "the cab display: active alarms, every bogie's components, link health"),
+    "depot": ("locomon_edge.depot.cli", "the depot: collect the fleet into SQLite, close alarms, router, report"),
 }
+
+# optional dependencies -> the extra that installs them
+EXTRAS = {"rich": "ground", "matplotlib": "ground"}
+
+
+def _missing_message(command: str, name: str) -> str:
+    top = str(name).split(".")[0]
+    if top not in EXTRAS:
+        return f"locomon-edge {command}: not available in this build ({name} missing)"
+    return f"locomon-edge {command}: optional dependency {top} missing: pip install 'locomon_edge[{EXTRAS[top]}]'"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,9 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:
-            if not module.startswith(str(e.name)):
+            if not module.startswith(str(e.name)) and str(e.name).split(".")[0] not in EXTRAS:
                 raise
-            p.set_defaults(_missing=True)
+            p.set_defaults(_missing=str(e.name))
             continue
         mod.add_arguments(p)
     return parser
@@ -53,8 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "_missing", False):
-        print(f"locomon-edge {args.command}: not available in this build", file=sys.stderr)
+    if getattr(args, "_missing", None):
+        print(_missing_message(args.command, args._missing), file=sys.stderr)
         return 2
     import logging
 
@@ -68,6 +81,11 @@ def main(argv: list[str] | None = None) -> int:
     except LocomonError as e:
         print(f"locomon-edge {args.command}: {e}", file=sys.stderr)
         return 1
+    except ModuleNotFoundError as e:
+        if str(e.name).split(".")[0] not in EXTRAS:
+            raise
+        print(_missing_message(args.command, e.name), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

@@ -9,7 +9,7 @@ then live). Phase 2 (back from a day out of reach): every vehicle leaves, fills 
 ``--hours`` of snapshots (one per ``--snapshot-interval-s``, the daemon's default 60 s) and
 ``--day-alarms`` alarms, then all come back at the same moment and go on publishing live; the
 collector catches every outbox up. The router and the collector are separate processes
-(``tools/depot_collector.py router`` and ``run``); the vehicles share this process, one Zenoh
+(``locomon-edge depot router`` and ``collect``); the vehicles share this process, one Zenoh
 session each. Checks that the database holds every record of every outbox exactly once and that
 every vehicle received the depot's outbox acknowledgement; prints measured numbers as JSON.
 """
@@ -28,11 +28,11 @@ import threading
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+from fleet import SimVehicle, estimate_template
 
-from depot.fleet import SimVehicle, estimate_template  # noqa: E402
-from depot.zsession import free_port, tcp, wait_transport  # noqa: E402
+from locomon_edge.zsession import free_port, tcp, wait_transport
+
+HERE = Path(__file__).resolve().parent
 
 
 def _counts(db: Path) -> tuple[dict[str, int], int]:
@@ -127,10 +127,10 @@ def main(argv=None) -> int:
     results: dict = {"vehicles": args.vehicles, "burst": args.burst, "hours": args.hours,
                      "snapshot_interval_s": snap_s, "page_size": page, "day_alarms": args.day_alarms}
     try:
-        procs.append(subprocess.Popen([py, str(HERE / "depot_collector.py"), "router", "--listen", ep],
+        procs.append(subprocess.Popen([py, "-m", "locomon_edge.cli", "depot", "router", "--listen", ep],
                                       stderr=open(tmp / "router.log", "w")))
         procs.append(subprocess.Popen(
-            [py, str(HERE / "depot_collector.py"), "run", "--config", args.config, "--connect", ep, "--db", str(db),
+            [py, "-m", "locomon_edge.cli", "depot", "collect", "--config", args.config, "--connect", ep, "--db", str(db),
              "--poll-s", "5", "--stale-s", "3", "--status-s", "5", "--stats-json", str(tmp / "collector.json")],
             stderr=open(tmp / "collector.log", "w")))
         template = estimate_template(cfg)

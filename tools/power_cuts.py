@@ -37,9 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from depot.testing import LOCOMON_EDGE, PY, ROOT, TOOLS, Proc, free_port, query, tcp, wait_for  # noqa: E402
+from subprocs import LOCOMON_EDGE, PY, ROOT, TOOLS, Proc, free_port, query, tcp, wait_for
 
 READY = re.compile(rb"ready in [0-9.]+ s")
 

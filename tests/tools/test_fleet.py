@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from depot.testing import PY, TOOLS, query
+from tests.support.processes import PY, TOOLS, query
 
 
 @pytest.mark.slow

@@ -1,5 +1,5 @@
-"""The cab screen as a pure model: :class:`CabState` is fed the daemon's messages, :func:`render_text`
-returns what the driver sees (tests assert on it), :func:`build` the rich renderable for the terminal.
+"""The cab screen as a pure model: :class:`CabState` is fed the daemon's messages
+(:mod:`locomon_edge.cab.screen` draws it).
 
 Component status per estimate (first that applies): ``fault`` (named by an active suspension
 alarm), ``sensor fault`` (frozen, or listed by an active sensor alarm), ``not identifiable``,
@@ -15,18 +15,16 @@ is raised again). Acknowledging never closes an alarm: only the depot does.
 
 from __future__ import annotations
 
-import io
 import time
 from dataclasses import dataclass, field
 
-from . import keys
+from .. import protocol
 
 SEVERITY_RANK = {"critical": 0, "maintenance": 1, "advisory": 2}
-STATUS_STYLE = {"OK": "green", "watch": "yellow", "fault": "bold red", "settling": "cyan",
-                "not identifiable": "dim", "sensor fault": "magenta"}
 
 
-def _fmt_age(s: float | None) -> str:
+def fmt_age(s: float | None) -> str:
+    """An age in s as the cab shows it: ``12.3 s``, ``4.5 min``, ``2.0 h``, or ``never``."""
     if s is None:
         return "never"
     if s < 60:
@@ -34,24 +32,6 @@ def _fmt_age(s: float | None) -> str:
     if s < 3600:
         return f"{s / 60:.1f} min"
     return f"{s / 3600:.1f} h"
-
-
-def _fmt_up(s) -> str:
-    try:
-        s = int(float(s))
-    except (TypeError, ValueError):
-        return "?"
-    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
-def _si(v, unit: str | None) -> str:
-    if v is None:
-        return "-"
-    a = abs(v)
-    for f, p in ((1e6, "M"), (1e3, "k")):
-        if a >= f:
-            return f"{v / f:.3g} {p}{unit or ''}"
-    return f"{v:.3g} {unit or ''}".strip()
 
 
 @dataclass
@@ -84,18 +64,18 @@ class CabState:
         if not isinstance(payload, dict):
             self.malformed += 1
             return
-        if suffix in (keys.ALARM_ACK, keys.ALARM_CLOSE, keys.OUTBOX_ACK):
+        if suffix in (protocol.ALARM_ACK, protocol.ALARM_CLOSE, protocol.OUTBOX_ACK):
             return
         try:
-            if suffix.startswith(keys.ESTIMATES + "/"):
+            if suffix.startswith(protocol.ESTIMATES + "/"):
                 b, m = payload.get("bogie"), payload.get("module")
                 for e in payload["estimates"]:
                     self.estimates[(e.get("bogie", b), e.get("module", m), e["name"])] = e
-            elif suffix == keys.ALARM_EVENTS:
+            elif suffix == protocol.ALARM_EVENTS:
                 self._event(payload["event"], payload.get("seq"))
-            elif suffix == keys.ALARMS_ACTIVE:
+            elif suffix == protocol.ALARMS_ACTIVE:
                 self.alarms = {a["id"]: a for a in payload["alarms"]}
-            elif suffix == keys.HEALTH:
+            elif suffix == protocol.HEALTH:
                 up = payload.get("uptime_s")
                 old = (self.health or {}).get("uptime_s")
                 if isinstance(up, (int, float)) and isinstance(old, (int, float)) and up + 1.0 < old:
@@ -154,13 +134,13 @@ class CabState:
         now = time.monotonic() if now is None else now
         if self.transports == 0:
             age = None if self.last_update is None else now - self.last_update
-            return "down", f"LINK DOWN - no connection to the vehicle computer (last data {_fmt_age(age)} ago)"
+            return "down", f"LINK DOWN - no connection to the vehicle computer (last data {fmt_age(age)} ago)"
         if self.last_update is None:
             return "waiting", "waiting for the vehicle computer..."
         age = now - self.last_update
         if age > self.stale_s:
-            return "stale", f"NO DATA for {_fmt_age(age)} - daemon or link down; values below are old"
-        return "ok", f"link OK, last update {_fmt_age(age)} ago"
+            return "stale", f"NO DATA for {fmt_age(age)} - daemon or link down; values below are old"
+        return "ok", f"link OK, last update {fmt_age(age)} ago"
 
     def status(self, e: dict) -> str:
         key = f"{e.get('bogie')}.{e.get('module')}.{e.get('name')}"
@@ -191,99 +171,7 @@ class CabState:
 
 
 def ack_payload(vehicle: str, alarm_id: str, now_utc: float | None = None) -> dict:
-    return {"schema": keys.PAYLOAD_SCHEMA, "kind": "alarm_ack", "vehicle": vehicle, "alarm_id": alarm_id,
+    return {"schema": protocol.PAYLOAD_SCHEMA, "kind": protocol.PAYLOAD_ALARM_ACK, "vehicle": vehicle, "alarm_id": alarm_id,
             "utc": time.time() if now_utc is None else now_utc, "by": "cab"}
 
 
-def build(state: CabState, now: float | None = None, now_utc: float | None = None, width: int = 160):
-    """The screen as a rich renderable (bogies side by side from ``width`` 150 on)."""
-    from rich.console import Group
-    from rich.panel import Panel
-    from rich.table import Table
-    from rich.text import Text
-
-    now = time.monotonic() if now is None else now
-    now_utc = time.time() if now_utc is None else now_utc
-    parts = []
-    link, link_text = state.link(now)
-    head = Text()
-    head.append(f"LOCOMON  {state.vehicle}  ", style="bold")
-    head.append(time.strftime("%H:%M:%S UTC", time.gmtime(now_utc)) + "  ")
-    head.append(link_text, style="green" if link == "ok" else "bold white on red")
-    parts.append(head)
-    h = state.health or {}
-    ht = Text()
-    if h:
-        ob = h.get("outbox") or {}
-        sens = h.get("sensors") or {}
-        faults = sens.get("faults") if isinstance(sens, dict) else None
-        bad_sensors = [f"{k} {v}" for k, v in faults.items()] if isinstance(faults, dict) else []
-        ht.append(f"daemon {h.get('software_version', '?')} up {_fmt_up(h.get('uptime_s'))}, "
-                  f"{h.get('frame_rate_hz', '?')} frames/s, cpu {h.get('cpu_pct', '?')} %, "
-                  f"outbox queue {ob.get('queue_depth', '?')}, clock {'sync' if h.get('clock_synchronised') else 'NOT SYNC'}"
-                  f", health {_fmt_age(None if state.last_health is None else now - state.last_health)} ago")
-        if bad_sensors:
-            ht.append(f"  sensor faults: {', '.join(bad_sensors[:4])}" + (" ..." if len(bad_sensors) > 4 else ""),
-                      style="magenta")
-    else:
-        ht.append("daemon health: none received yet")
-    if state.restarted_at is not None and now - state.restarted_at < 60:
-        ht.append(f"  DAEMON RESTARTED {_fmt_age(now - state.restarted_at)} ago", style="bold yellow")
-    parts.append(ht)
-
-    alarms = state.sorted_alarms()
-    at = Table(expand=True, show_edge=False, pad_edge=False, box=None)
-    for col in ("#", "severity", "bogie", "component", "condition", "reads", "advice"):
-        at.add_column(col, overflow="fold", ratio=4 if col == "advice" else None)
-    for i, a in enumerate(alarms, 1):
-        quiet = state.silenced(a)
-        sev = str(a.get("severity", "?")).upper()
-        style = "dim" if quiet else ("bold white on red" if a.get("severity") == "critical" else "bold yellow")
-        ratio = a.get("ratio")
-        comps = ", ".join(a.get("components") or ())
-        at.add_row(str(i), Text(sev + (" (ack)" if quiet else ""), style=style), str(a.get("bogie") or "-"),
-                   comps, str(a.get("condition", "")), "-" if ratio is None else f"{100 * ratio:.0f} %",
-                   Text(str(a.get("advice", "")), style="dim" if quiet else "bold"))
-    title = (f"ACTIVE ALARMS ({len(alarms)})  - press 1-9 to acknowledge, a = first unacknowledged"
-             if alarms else "NO ACTIVE ALARMS")
-    parts.append(Panel(at if alarms else Text("all monitored components OK or being assessed", style="green"),
-                       title=title, border_style="red" if any(not state.silenced(a) for a in alarms) else "green"))
-
-    bogies = sorted({k[0] for k in state.estimates})
-    panels = []
-    for b in bogies:
-        t = Table(expand=True, show_edge=False, pad_edge=False, box=None)
-        for col, mw in (("mod", 3), ("estimate", 8), ("status", 16), ("%", 4), ("value", 11), ("reference", 11)):
-            t.add_column(col, overflow="ellipsis", no_wrap=True, min_width=mw)
-        last_module = None
-        for (bb, m, n), e in sorted(state.estimates.items()):
-            if bb != b:
-                continue
-            st = state.status(e)
-            r = e.get("ratio")
-            t.add_row(m[:3] if m != last_module else "", n, Text(st, style=STATUS_STYLE.get(st, "")),
-                      "-" if r is None else f"{100 * r:.0f}", _si(e.get("estimate"), e.get("unit")),
-                      _si(e.get("reference"), e.get("unit")))
-            last_module = m
-        panels.append(Panel(t, title=f"BOGIE {b}"))
-    if panels and width >= 150:
-        grid = Table.grid(expand=True)
-        for _ in panels:
-            grid.add_column(ratio=1)
-        grid.add_row(*panels)
-        parts.append(grid)
-    elif panels:
-        parts.extend(panels)
-    else:
-        parts.append(Text("no estimates received yet", style="dim"))
-    return Group(*parts)
-
-
-def render_text(state: CabState, now: float | None = None, now_utc: float | None = None, width: int = 160) -> str:
-    """The screen as plain text (what a test asserts on)."""
-    from rich.console import Console
-
-    buf = io.StringIO()
-    Console(file=buf, width=width, color_system=None, force_terminal=False, legacy_windows=False).print(
-        build(state, now, now_utc, width))
-    return buf.getvalue()

@@ -8,10 +8,10 @@ import time
 
 import pytest
 
-from depot.collector import close_code
-from depot.store import Store
-from depot.testing import (PY, TOOLS, collector, config_copy, daemon, free_port, query, recording, router,
-                           wait_for)
+from locomon_edge.depot.collector import close_code
+from locomon_edge.depot.store import Store
+from tests.support.processes import (collector, config_copy, daemon, depot_argv, free_port, query, recording, router,
+                                     wait_for)
 
 
 def _alarm_payload(vehicle: str, seq: int, alarm_seq: int, event: str = "raised") -> dict:
@@ -65,9 +65,10 @@ def test_close_codes():
 
 
 def test_close_command_reaches_the_vehicle(tmp_path):
-    """`depot_collector.py close` through a router to a (simulated) vehicle, recorded in the db."""
-    from depot.fleet import SimVehicle
-    from depot.zsession import open_session, tcp, wait_transport
+    """`locomon-edge depot close` through a router to a (simulated) vehicle, recorded in the db."""
+    from fleet import SimVehicle
+
+    from locomon_edge.zsession import open_session, tcp, wait_transport
 
     port = free_port()
     r = open_session("router", listen=[tcp(port)])
@@ -76,8 +77,8 @@ def test_close_command_reaches_the_vehicle(tmp_path):
         v.connect([tcp(port)])
         assert wait_transport(v.session, 10)
         db = tmp_path / "d.sqlite"
-        out = subprocess.run([PY, str(TOOLS / "depot_collector.py"), "close", "loco-0042-000007", "--action",
-                              "yaw damper replaced", "--db", str(db), "--connect", tcp(port)],
+        out = subprocess.run(depot_argv("close", "loco-0042-000007", "--action", "yaw damper replaced",
+                                        "--db", str(db), "--connect", tcp(port)),
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr
         assert json.loads(out.stdout)["sent_now"] is True
@@ -86,8 +87,7 @@ def test_close_command_reaches_the_vehicle(tmp_path):
         assert (got["alarm_id"], got["action"], got["note"]) == ("loco-0042-000007", "replaced", "yaw damper replaced")
         assert query(db, "SELECT vehicle, alarm_id, action, sent_count, confirmed_seq FROM closes") == [
             ("loco-0042", "loco-0042-000007", "replaced", 1, None)]
-        bad = subprocess.run([PY, str(TOOLS / "depot_collector.py"), "close", "nonsense", "--action", "x",
-                              "--db", str(db)], capture_output=True, text=True, timeout=60)
+        bad = subprocess.run(depot_argv("close", "nonsense", "--action", "x", "--db", str(db)), capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and "alarm id" in bad.stderr
     finally:
         v.disconnect()
@@ -97,9 +97,10 @@ def test_close_command_reaches_the_vehicle(tmp_path):
 def test_collector_takes_only_its_share_and_catches_up_what_it_missed(tmp_path):
     """In-process collector (client) behind a router: --vehicles 'a-$*' stores a-1 and ignores b-1;
     alarms a-1 raised while the collector was not there arrive through the outbox, once."""
-    from depot.collector import Collector
-    from depot.fleet import SimVehicle
-    from depot.zsession import open_session, tcp, wait_transport
+    from fleet import SimVehicle
+
+    from locomon_edge.depot.collector import Collector
+    from locomon_edge.zsession import open_session, tcp, wait_transport
 
     port = free_port()
     r = open_session("router", listen=[tcp(port)])
@@ -131,7 +132,7 @@ def test_collector_takes_only_its_share_and_catches_up_what_it_missed(tmp_path):
         assert query(db, "SELECT DISTINCT vehicle FROM records") == [("a-1",)]
         assert query(db, "SELECT seq FROM alarm_events ORDER BY seq") == [(s,) for s in va.alarm_seqs]
         assert vb.acked_upto == 0 and vb.queries == 0
-        # a close recorded at the depot (as `depot_collector.py close` does without a link) is sent by
+        # a close recorded at the depot (as `locomon-edge depot close` does without a link) is sent by
         # the running collector and re-sent until the vehicle's `closed` event confirms it
         first = va.book.active()[0].id
         store.submit("close_request", "a-1", first, "replaced", "yaw damper replaced", time.time())

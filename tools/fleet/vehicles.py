@@ -1,4 +1,5 @@
-"""Lightweight simulated vehicles for the depot: the daemon's Zenoh interface without its core.
+"""Lightweight simulated vehicles for the depot: the daemon's Zenoh interface without its core
+(the test load of ``tools/fleet_sim.py`` and of the depot tests).
 
 Each :class:`SimVehicle` has its own Zenoh session and speaks exactly what the daemon speaks
 (``locomon_edge/shell/runtime.py``): estimates per bogie and module and a health heartbeat
@@ -17,8 +18,8 @@ import random
 import threading
 import time
 
-from . import keys
-from .zsession import open_session
+from locomon_edge import protocol
+from locomon_edge.zsession import open_session
 
 SOFTWARE_VERSION = "fleet-sim"
 
@@ -32,7 +33,7 @@ def estimate_template(cfg) -> list[dict]:
 
 
 class SimVehicle:
-    def __init__(self, vehicle: str, template: list[dict], prefix: str = keys.DEFAULT_PREFIX, page_size: int = 200,
+    def __init__(self, vehicle: str, template: list[dict], prefix: str = protocol.DEFAULT_PREFIX, page_size: int = 200,
                  config_hash: str = "sim", seed: int = 0, raw_bytes: int = 1024):
         from locomon_edge.diagnosis.alarms import AlarmBook
 
@@ -64,11 +65,11 @@ class SimVehicle:
         self.session = open_session(mode, listen=listen, connect=connect)
         s = self.session
         self._declared = [
-            s.declare_queryable(self.key(keys.OUTBOX), self._on_outbox, complete=True),
-            s.declare_queryable(self.key(keys.RAW + "/*"), self._on_raw, complete=True),
-            s.declare_subscriber(self.key(keys.OUTBOX_ACK), self._on_ack),
-            s.declare_subscriber(self.key(keys.ALARM_ACK), lambda smp: self.acks.append(json.loads(smp.payload.to_bytes()))),
-            s.declare_subscriber(self.key(keys.ALARM_CLOSE), self._on_close),
+            s.declare_queryable(self.key(protocol.OUTBOX), self._on_outbox, complete=True),
+            s.declare_queryable(self.key(protocol.RAW + "/*"), self._on_raw, complete=True),
+            s.declare_subscriber(self.key(protocol.OUTBOX_ACK), self._on_ack),
+            s.declare_subscriber(self.key(protocol.ALARM_ACK), lambda smp: self.acks.append(json.loads(smp.payload.to_bytes()))),
+            s.declare_subscriber(self.key(protocol.ALARM_CLOSE), self._on_close),
         ]
 
     def disconnect(self) -> None:
@@ -83,11 +84,10 @@ class SimVehicle:
             self.session = None
 
     def key(self, suffix: str) -> str:
-        return keys.key(self.prefix, self.vehicle, suffix)
+        return protocol.key(self.prefix, self.vehicle, suffix)
 
     def envelope(self, kind: str, **body) -> dict:
-        return {"schema": keys.PAYLOAD_SCHEMA, "kind": kind, "software_version": SOFTWARE_VERSION,
-                "config_hash": self.config_hash, "vehicle": self.vehicle, **body}
+        return protocol.envelope(kind, SOFTWARE_VERSION, self.config_hash, self.vehicle, **body)
 
     def _put(self, suffix: str, obj: dict) -> None:
         import zenoh
@@ -101,7 +101,7 @@ class SimVehicle:
                                                  congestion_control=zenoh.CongestionControl.DROP)
             self._pubs[k] = pub
             self._declared.append(pub)
-        pub.put(keys.dumps(obj))
+        pub.put(protocol.dumps(obj))
 
     # -- content -----------------------------------------------------------------------------------
     def estimates(self) -> list[dict]:
@@ -127,7 +127,7 @@ class SimVehicle:
                    "payload": payload}
             self.records.append(json.dumps(rec, separators=(",", ":")))
             self.kinds.append(kind)
-            if kind == keys.KIND_ALARM:
+            if kind == protocol.KIND_ALARM:
                 self.alarm_seqs.append(seq)
         return seq
 
@@ -139,17 +139,17 @@ class SimVehicle:
         for e in self.estimates():
             groups.setdefault((e["bogie"], e["module"]), []).append(e)
         for (bogie, module), items in sorted(groups.items()):
-            self._put(f"{keys.ESTIMATES}/{bogie}/{module}",
+            self._put(f"{protocol.ESTIMATES}/{bogie}/{module}",
                       self.envelope("estimates", bogie=bogie, module=module, estimates=items,
                                     sample_index=self.sample_index, utc=utc, clock_synchronised=True))
-        self._put(keys.HEALTH, self.envelope(
+        self._put(protocol.HEALTH, self.envelope(
             "health", uptime_s=round(time.monotonic() - self.t_start, 3), utc=utc, clock_synchronised=True,
             source="sim", frame_rate_hz=2000.0, cpu_pct=12.0, sample_index=self.sample_index, processing_errors=0,
             sensors={}, outbox={"queue_depth": 0, "next_seq": self.next_seq}))
 
     def snapshot(self, utc: float) -> int:
         """An estimate snapshot into the outbox only (as the daemon does every 60 s)."""
-        return self._append(keys.KIND_SNAPSHOT, keys.ESTIMATES,
+        return self._append(protocol.KIND_SNAPSHOT, protocol.ESTIMATES,
                             self.envelope("snapshot", estimates=self.estimates(), sample_index=self.sample_index, utc=utc),
                             utc)
 
@@ -169,9 +169,9 @@ class SimVehicle:
                 std=0.02 * (e["reference"] or 1.0), reference=e["reference"] or 1.0, ratio=0.5,
                 source=f"sim.{i}")
             payload = self.envelope("alarm_event", event=ev.to_dict(), sample_index=self.sample_index, utc=utc)
-            seqs.append(self._append(keys.KIND_ALARM, keys.ALARM_EVENTS, payload, utc))
+            seqs.append(self._append(protocol.KIND_ALARM, protocol.ALARM_EVENTS, payload, utc))
             if publish:
-                self._put(keys.ALARM_EVENTS, payload)
+                self._put(protocol.ALARM_EVENTS, payload)
         return seqs
 
     def offline_day(self, hours: float, snapshot_interval_s: float, n_alarms: int, t_end: float | None = None) -> None:
@@ -207,7 +207,7 @@ class SimVehicle:
             more = nxt <= total
             env = self.envelope("outbox_page", next=nxt, more=more, records=[])
             head = json.dumps(env, separators=(",", ":"))[:-len("[]}")]
-            query.reply(self.key(keys.OUTBOX), (head + "[" + ",".join(recs) + "]}").encode())
+            query.reply(self.key(protocol.OUTBOX), (head + "[" + ",".join(recs) + "]}").encode())
         except Exception as e:  # noqa: BLE001
             query.reply_err(f"bad outbox query: {e}".encode())
         finally:
@@ -220,7 +220,7 @@ class SimVehicle:
                 query.reply_err(f"no raw window for alarm {seq}".encode())
             else:
                 meta = {"alarm_seq": seq, "format": "sim", "rate_hz": 1000.0, "complete": True}
-                query.reply(self.key(f"{keys.RAW}/{seq}"), bytes(self.raw_bytes), attachment=json.dumps(meta).encode())
+                query.reply(self.key(f"{protocol.RAW}/{seq}"), bytes(self.raw_bytes), attachment=json.dumps(meta).encode())
         finally:
             query.drop()
 
@@ -241,8 +241,8 @@ class SimVehicle:
                 return
             ev = self.book.close(alarm_id, action, note, Seen(self.sample_index, time.time()), ("yaw",))
         payload = self.envelope("alarm_event", event=ev.to_dict(), sample_index=self.sample_index, utc=time.time())
-        self._append(keys.KIND_ALARM, keys.ALARM_EVENTS, payload, time.time())
-        self._put(keys.ALARM_EVENTS, payload)
+        self._append(protocol.KIND_ALARM, protocol.ALARM_EVENTS, payload, time.time())
+        self._put(protocol.ALARM_EVENTS, payload)
 
     def _on_ack(self, sample) -> None:
         try:

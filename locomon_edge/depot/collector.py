@@ -28,7 +28,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from . import keys
+from .. import protocol
 from .store import Store, connect
 
 log = logging.getLogger(__name__)
@@ -53,13 +53,13 @@ def close_code(action_text: str) -> str:
 
 
 def close_payload(alarm_id: str, vehicle: str, action_text: str, code: str | None = None, now: float | None = None) -> dict:
-    return {"schema": keys.PAYLOAD_SCHEMA, "kind": "alarm_close", "vehicle": vehicle, "alarm_id": alarm_id,
+    return {"schema": protocol.PAYLOAD_SCHEMA, "kind": protocol.PAYLOAD_ALARM_CLOSE, "vehicle": vehicle, "alarm_id": alarm_id,
             "action": code or close_code(action_text), "note": action_text, "utc": time.time() if now is None else now,
             "by": "depot"}
 
 
 class Collector:
-    def __init__(self, session, store: Store, prefix: str = keys.DEFAULT_PREFIX, poll_s: float = 30.0,
+    def __init__(self, session, store: Store, prefix: str = protocol.DEFAULT_PREFIX, poll_s: float = 30.0,
                  stale_s: float = 5.0, page_limit: int | None = None, workers: int = 4, fetch_raw: bool = True,
                  raw_retry_s: float = 5.0, raw_max_tries: int = 60, query_timeout_s: float = 10.0,
                  max_backlog: int = 20_000, vehicles: str = "*"):
@@ -94,7 +94,7 @@ class Collector:
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
-        self._sub = self.session.declare_subscriber(keys.fleet(self.prefix, self.vehicles), self._on_sample)
+        self._sub = self.session.declare_subscriber(protocol.fleet(self.prefix, self.vehicles), self._on_sample)
         for target, name in ((self._poll_loop, "discovery"), (self._raw_loop, "raw-fetch")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -118,11 +118,11 @@ class Collector:
     def _on_sample(self, sample) -> None:
         """Zenoh thread: decode and hand over; never blocks on the disk."""
         now = time.time()
-        got = keys.split(self.prefix, sample.key_expr)
+        got = protocol.split(self.prefix, sample.key_expr)
         if got is None:
             return
         vehicle, suffix = got
-        if suffix in (keys.OUTBOX_ACK, keys.ALARM_ACK, keys.ALARM_CLOSE):
+        if suffix in (protocol.OUTBOX_ACK, protocol.ALARM_ACK, protocol.ALARM_CLOSE):
             return  # commands to the vehicle (ours or the cab's)
         self.stats["messages"] += 1
         try:
@@ -137,9 +137,9 @@ class Collector:
             log.warning("malformed payload on %s: %s", sample.key_expr, e)
             return
         catch = False
-        if suffix.startswith(keys.ESTIMATES + "/"):
+        if suffix.startswith(protocol.ESTIMATES + "/"):
             self.store.submit("estimates", payload, now)
-        elif suffix == keys.ALARM_EVENTS:
+        elif suffix == protocol.ALARM_EVENTS:
             if not isinstance(payload.get("seq"), int) or not isinstance(payload.get("event"), dict):
                 self.stats["malformed"] += 1
                 return
@@ -149,14 +149,14 @@ class Collector:
             if prev is not None and seq > prev + 1 and seq > self._mark.get(vehicle, 0):
                 catch = True  # something between went missing (or was a snapshot): read the outbox
             self._live_seq[vehicle] = max(seq, prev or 0)
-        elif suffix == keys.HEALTH:
+        elif suffix == protocol.HEALTH:
             self.store.submit("health", payload, now)
             up = payload.get("uptime_s")
             if isinstance(up, (int, float)):
                 if up < self._uptime.get(vehicle, -1.0):
                     catch = True  # the daemon restarted
                 self._uptime[vehicle] = float(up)
-        elif suffix == keys.ALARMS_ACTIVE:
+        elif suffix == protocol.ALARMS_ACTIVE:
             self.store.submit("active", payload, now)
         last = self._last_heard.get(vehicle)
         self._last_heard[vehicle] = now
@@ -204,7 +204,7 @@ class Collector:
         while not self._stop.is_set():
             while self.store.backlog > self.max_backlog and not self._stop.is_set():
                 time.sleep(0.05)
-            replies = self._query(keys.outbox_selector(self.prefix, vehicle, frm, self.page_limit))
+            replies = self._query(protocol.outbox_selector(self.prefix, vehicle, frm, self.page_limit))
             page = None
             for r in replies:
                 if r.ok is None:
@@ -239,21 +239,21 @@ class Collector:
         self.stats["catchups"] += 1
         self.store.submit("catchup_done", vehicle, time.time())
         if got_any and self.store.flush():
-            self._put(keys.key(self.prefix, vehicle, keys.OUTBOX_ACK), {"upto": self._mark[vehicle] - 1})
+            self._put(protocol.key(self.prefix, vehicle, protocol.OUTBOX_ACK), {"upto": self._mark[vehicle] - 1})
         self.stats["last_catchup_done"] = time.time()
         return True
 
     def _poll_loop(self) -> None:
         while not self._stop.wait(self.poll_s):
             try:
-                replies = self._query(f"{self.prefix}/{self.vehicles}/{keys.OUTBOX}?from={DISCOVERY_FROM}")
+                replies = self._query(f"{self.prefix}/{self.vehicles}/{protocol.OUTBOX}?from={DISCOVERY_FROM}")
             except Exception as e:  # noqa: BLE001 - session closing
                 log.debug("discovery failed: %s", e)
                 continue
             for r in replies:
                 if r.ok is None:
                     continue
-                got = keys.split(self.prefix, r.ok.key_expr)
+                got = protocol.split(self.prefix, r.ok.key_expr)
                 if got is not None:
                     self.request_catchup(got[0])
 
@@ -261,7 +261,7 @@ class Collector:
         import zenoh
 
         try:
-            self.session.put(key, keys.dumps(obj), encoding=zenoh.Encoding.APPLICATION_JSON,
+            self.session.put(key, protocol.dumps(obj), encoding=zenoh.Encoding.APPLICATION_JSON,
                              congestion_control=zenoh.CongestionControl.DROP)
         except Exception as e:  # noqa: BLE001
             log.warning("put %s failed: %s", key, e)
@@ -281,7 +281,7 @@ class Collector:
                 if self._stop.is_set():
                     return
                 try:
-                    replies = self._query(keys.key(self.prefix, vehicle, f"{keys.RAW}/{seq}"))
+                    replies = self._query(protocol.key(self.prefix, vehicle, f"{protocol.RAW}/{seq}"))
                 except Exception:  # noqa: BLE001
                     replies = []
                 ok = next((r.ok for r in replies if r.ok is not None), None)
@@ -320,7 +320,7 @@ class Collector:
 
     def send_close(self, vehicle: str, alarm_id: str, action_text: str, code: str | None = None) -> dict:
         payload = close_payload(alarm_id, vehicle, action_text, code)
-        self._put(keys.key(self.prefix, vehicle, keys.ALARM_CLOSE), payload)
+        self._put(protocol.key(self.prefix, vehicle, protocol.ALARM_CLOSE), payload)
         self.store.submit("close_sent", vehicle, alarm_id, time.time())
         self.stats["closes_sent"] += 1
         return payload

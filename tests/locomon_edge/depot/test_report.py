@@ -12,9 +12,10 @@ import pytest
 
 from locomon_edge.config import load_config
 
-from depot.fleet import SimVehicle, estimate_template
-from depot.store import Store
-from depot.testing import PY, ROOT, TOOLS
+from fleet import SimVehicle, estimate_template
+
+from locomon_edge.depot.store import Store
+from tests.support.processes import ROOT, depot_argv
 
 CFG = load_config(ROOT / "config" / "locomon.yaml")
 
@@ -54,7 +55,7 @@ def report(depot_db, tmp_path_factory):
     """The report written once by the command line tool (both tests look at the same files)."""
     db, v = depot_db
     out = tmp_path_factory.mktemp("report_out") / "report"
-    r = subprocess.run([PY, str(TOOLS / "depot_report.py"), "--db", str(db), "--vehicle", v.vehicle, "--out", str(out)],
+    r = subprocess.run(depot_argv("report", "--db", str(db), "--vehicle", v.vehicle, "--out", str(out)),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     return out
@@ -76,8 +77,7 @@ def test_report_html_and_figures(depot_db, report, tmp_path):
     assert "loco-0007-000001" in html and "simulated: inspect at the next depot visit" in html
     assert "route_km 100.0" in html  # position where known
     assert " UTC</td>" in html
-    missing = subprocess.run([PY, str(TOOLS / "depot_report.py"), "--db", str(db), "--vehicle", "nope",
-                              "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    missing = subprocess.run(depot_argv("report", "--db", str(db), "--vehicle", "nope", "--out", str(tmp_path / "x")), capture_output=True, text=True, timeout=120)
     assert missing.returncode == 2 and "loco-0007" in missing.stderr
 
 

@@ -11,9 +11,12 @@ import pytest
 from locomon_edge.config import load_config
 from locomon_edge.diagnosis.alarms import AlarmBook, Seen
 
-from cab_display import CabLink
-from depot.cab import CabState, render_text
-from depot.testing import PY, ROOT, TOOLS, daemon, free_port, query, recording, wait_for
+from locomon_edge.cab.cli import CabLink
+from locomon_edge.cab.model import CabState
+from locomon_edge.cab.screen import render_text
+from tests.support.processes import PY, ROOT, daemon, depot_argv, free_port, query, recording, wait_for
+
+CAB = [PY, "-m", "locomon_edge.cli", "cab"]  # locomon-edge cab, by this interpreter
 
 CFG = load_config(ROOT / "config" / "locomon.yaml")
 ADVICE = "Yaw damper pair below 60 %: reduce speed to the restricted limit for bogie hunting."
@@ -109,8 +112,9 @@ def test_component_status_and_link_states():
 
 def test_cab_link_survives_vehicle_leaving_and_restarting():
     """Over real Zenoh sessions: data, the vehicle computer gone (link down), back with a new uptime."""
-    from depot.fleet import SimVehicle
-    from depot.zsession import n_transports, open_session, tcp, wait_transport
+    from fleet import SimVehicle
+
+    from locomon_edge.zsession import n_transports, open_session, tcp, wait_transport
 
     port = free_port()
     cab_session = open_session("peer", listen=[tcp(port)])
@@ -158,8 +162,9 @@ def test_key_press_on_the_terminal_acknowledges(tmp_path):
     import select
     import threading
 
-    from depot.fleet import SimVehicle
-    from depot.zsession import tcp
+    from fleet import SimVehicle
+
+    from locomon_edge.zsession import tcp
 
     port = free_port()
     v = SimVehicle("loco-0001", template=[_est("Csx", 0.4)])
@@ -178,7 +183,7 @@ def test_key_press_on_the_terminal_acknowledges(tmp_path):
     t = threading.Thread(target=tick, daemon=True)
     t.start()
     master, slave = pty.openpty()
-    proc = subprocess.Popen([PY, str(TOOLS / "cab_display.py"), "--config", str(ROOT / "config" / "locomon.yaml"),
+    proc = subprocess.Popen([*CAB, "--config", str(ROOT / "config" / "locomon.yaml"),
                              "--connect", tcp(port), "--duration-s", "60"], stdin=slave, stdout=slave, stderr=slave,
                             env={**os.environ, "TERM": "xterm", "COLUMNS": "160", "LINES": "60"}, close_fds=True)
     os.close(slave)
@@ -222,7 +227,7 @@ def test_real_daemon_alarm_on_the_cab_acknowledged_then_closed_by_the_depot(tmp_
                  "an alarm raised by the daemon", procs=(d,))
         alarm = json.loads(query(outbox, "SELECT payload FROM records WHERE kind='alarm' ORDER BY seq LIMIT 1")[0][0])
         alarm = alarm["event"]["alarm"]
-        shot = subprocess.run([PY, str(TOOLS / "cab_display.py"), "--config", str(ROOT / "config" / "locomon.yaml"),
+        shot = subprocess.run([*CAB, "--config", str(ROOT / "config" / "locomon.yaml"),
                                "--connect", f"tcp/127.0.0.1:{dport}", "--once", "3"],
                               capture_output=True, text=True, timeout=60)
         assert shot.returncode == 0, shot.stderr
@@ -231,7 +236,7 @@ def test_real_daemon_alarm_on_the_cab_acknowledged_then_closed_by_the_depot(tmp_
         # raised before the cab started: known from the outbox replay, shown with its advice
         assert "ACTIVE ALARMS" in shot.stdout and alarm["components"][0] in shot.stdout
         assert " ".join(alarm["advice"].split()[:6]) in " ".join(shot.stdout.split())
-        ack = subprocess.run([PY, str(TOOLS / "cab_display.py"), "--config", str(ROOT / "config" / "locomon.yaml"),
+        ack = subprocess.run([*CAB, "--config", str(ROOT / "config" / "locomon.yaml"),
                               "--connect", f"tcp/127.0.0.1:{dport}", "--ack", alarm["id"], "--timeout-s", "15"],
                              capture_output=True, text=True, timeout=60)
         assert ack.returncode == 0, (ack.stdout, ack.stderr)
@@ -247,9 +252,9 @@ def test_real_daemon_alarm_on_the_cab_acknowledged_then_closed_by_the_depot(tmp_
         ev = wait_for(recorded, 20, "the acknowledgement in the daemon's outbox", procs=(d,))
         assert ev["alarm"]["state"] == "acknowledged"  # recorded, not closed
         # the depot closes it (here straight to the vehicle computer): the daemon records the action
-        close = subprocess.run([PY, str(TOOLS / "depot_collector.py"), "close", alarm["id"], "--action",
-                                "accelerometer sensor replaced", "--db", str(tmp_path / "depot.sqlite"),
-                                "--connect", f"tcp/127.0.0.1:{dport}"], capture_output=True, text=True, timeout=60)
+        close = subprocess.run(depot_argv("close", alarm["id"], "--action", "accelerometer sensor replaced",
+                                           "--db", str(tmp_path / "depot.sqlite"), "--connect", f"tcp/127.0.0.1:{dport}"),
+                               capture_output=True, text=True, timeout=60)
         assert close.returncode == 0 and json.loads(close.stdout)["sent_now"], close.stderr
 
         def closed():

@@ -1,0 +1,1 @@
+"""Test infrastructure shared by the test folders: processes, ports, waits."""
