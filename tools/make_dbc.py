@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 from locomon_edge.vehicle import parse_vehicle  # noqa: E402
 from locomon_edge._validate import Problems, Section  # noqa: E402

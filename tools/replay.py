@@ -11,9 +11,6 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main(log: str, interface: str = "socketcan", channels: list[str] | None = None, speed: float = 1.0,

@@ -38,9 +38,7 @@ def _package(tmp: Path, callee_body: str) -> Path:
 
 
 _RUN = """
-import sys
 from pathlib import Path
-sys.path[:0] = [{tmp!r}, {root!r}]
 from locomon_edge import _numba_cache as nc
 import numba.core.config as cfg
 cfg.CACHE_DIR = str(nc.cache_dir({base!r}, nc.source_digest(Path({tmp!r}) / "pkg")))
@@ -50,8 +48,9 @@ print(g(1))
 
 
 def _run(tmp: Path, base: Path) -> int:
-    code = _RUN.format(tmp=str(tmp), root=str(ROOT), base=str(base))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    code = _RUN.format(tmp=str(tmp), base=str(base))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp), str(ROOT)])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     return int(out.stdout.split()[-1])
 

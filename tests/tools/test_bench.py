@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "tools"))
 
 _env = dict(os.environ)
 import bench  # noqa: E402  (its bench_rls import pins BLAS threads in os.environ: undo for other tests)
