@@ -1,16 +1,50 @@
-"""Zenoh sessions of the cab display, the depot collector, the router and the fleet simulator.
+"""Zenoh session configs and open/wait helpers of the daemon, the cab display, the depot
+collector and router, the fleet simulator and the tests.
 
-Every session: multicast scouting and gossip off, explicit endpoints only. ``mode`` is ``peer``
-(connect to the vehicle's or the depot router's endpoint), ``router`` (the depot's own router,
-started from the Python package: no zenohd) or ``client``. ``config_file`` (a JSON5 file such as
-``config/zenoh-client.json5``) is read first; ``listen`` / ``connect`` replace its endpoints.
+Every session: multicast scouting and gossip off, explicit endpoints only.
+
+- :func:`zenoh_config`: the daemon's session, from its JSON5 file (``config/zenoh-vehicle.json5``);
+  ``listen`` / ``connect`` replace the file's endpoints.
+- :func:`loopback_config`: a peer with explicit endpoints only, for tests and tools.
+- :func:`session_config` / :func:`open_session`: the cab's and the depot's sessions. ``mode`` is
+  ``peer`` (connect to the vehicle's or the depot router's endpoint), ``router`` (the depot's own
+  router, started from the Python package: no zenohd) or ``client``. ``config_file`` (a JSON5 file
+  such as ``config/zenoh-client.json5``) is read first; ``listen`` / ``connect`` replace its
+  endpoints. These sessions keep retrying a lost or not yet started endpoint.
+
+zenoh is imported inside the functions, so importing this module stays cheap.
 """
 
 from __future__ import annotations
 
 import json
+import socket
 import time
 from pathlib import Path
+
+
+def zenoh_config(config_file: str | Path, listen: list[str] | None = None, connect: list[str] | None = None):
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(config_file))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def loopback_config(listen: list[str] | None = None, connect: list[str] | None = None):
+    """A session config for tests and tools: peer, no multicast scouting, no gossip, explicit endpoints."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    return conf
 
 
 def session_config(mode: str = "peer", listen: list[str] | None = None, connect: list[str] | None = None,
@@ -59,12 +93,12 @@ def wait_transport(session, timeout_s: float = 10.0) -> bool:
 
 
 def free_port() -> int:
-    import socket
-
+    """A TCP port on 127.0.0.1 that nothing listens on right now (the OS's pick)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 def tcp(port: int) -> str:
+    """The loopback endpoint ``tcp/127.0.0.1:PORT``."""
     return f"tcp/127.0.0.1:{int(port)}"
