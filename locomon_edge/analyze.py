@@ -181,7 +181,7 @@ def run_core(core, blocks, n_total: int, progress: bool = True, history_every_ti
     """Feed blocks to the core; returns (t_hist, est_hist {(bogie, module, name): array}, n_ticks).
 
     With ``processing`` (the daemon's chain: core + sensor monitor + diagnosis, see
-    locomon_edge.shell.processing) the blocks go through it, the diagnosis runs at the same
+    locomon_edge.pipeline.processing) the blocks go through it, the diagnosis runs at the same
     sample instants as in the daemon, and its alarm events are appended to ``events``."""
     import numpy as np
 
@@ -360,7 +360,7 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
                 seen[:] |= np.isfinite(blk.values).any(axis=0)
             yield blk
 
-    from .shell.processing import Processing
+    from .pipeline.processing import Processing
 
     processing = Processing(cfg, core=core)
     events: list = []

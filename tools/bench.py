@@ -231,7 +231,7 @@ def bench_core(table: Path, quick: bool) -> dict:
     from locomon_edge.analyze import table_blocks
     from locomon_edge.config import load_config
     from locomon_edge.core import MonitoringCore
-    from locomon_edge.shell.processing import Processing
+    from locomon_edge.pipeline.processing import Processing
 
     cfg = load_config(CONFIG)
     fs = float(cfg.can.sample_rate_hz)
@@ -308,7 +308,7 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500)
     and ``daemon_cpu_pct``."""
     from locomon_edge.canlog import iter_frame_batches
     from locomon_edge.config import load_config
-    from locomon_edge.shell.processing import Processing
+    from locomon_edge.pipeline.processing import Processing
     from locomon_edge.ticks import TickAssembler
 
     cfg = load_config(CONFIG)

@@ -91,7 +91,7 @@ class Chain:
 
     def __init__(self, cfg, diagnose: bool = True, processing=None):
         from locomon_edge.canlog import bus_number
-        from locomon_edge.shell.processing import Processing
+        from locomon_edge.pipeline.processing import Processing
         from locomon_edge.ticks import BlockGrid, TickAssembler
 
         self.cfg = cfg

@@ -17,15 +17,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from .. import __version__
-from ..canlog import bus_number
-from ..ticks import BlockGrid, TickAssembler, TickBlock, split_at_diagnosis_instants
+from ..pipeline import build
+from ..pipeline.driver import FramePipeline
+from ..pipeline.processing import Processing
+from ..pipeline.raw_ring import RawRing
+from ..ticks import TickBlock
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
 from .memory import drop_clean_library_pages
 from .outbox import Outbox
-from .processing import Processing
 from .sdnotify import Notifier
 
 log = logging.getLogger("locomon_edge.daemon")
@@ -94,111 +95,6 @@ def implausible_frames(core) -> dict:
             "by_bogie": per}
 
 
-@njit(cache=True)
-def _count(v, scale):
-    """The frame's int16 count of value ``v``: clip(rint(v / scale), -32767, 32767); -32768 when
-    ``v`` is not finite (not available)."""
-    c = v / scale
-    if not np.isfinite(c):
-        return np.int16(-32768)
-    c = np.rint(c)
-    if c > 32767.0:
-        c = 32767.0
-    elif c < -32767.0:
-        c = -32767.0
-    return np.int16(c)
-
-
-@njit(cache=True)
-def _ring_add(counts, index, scale, sample_index, block_values):
-    """counts[i % n] = the int16 counts of block_values[i], index[i % n] = i, for the block's last
-    n samples (n = the ring's length)."""
-    n = counts.shape[0]
-    k = sample_index.shape[0]
-    for r in range(max(0, k - n), k):
-        i = sample_index[r]
-        s = i % n
-        index[s] = i
-        for j in range(counts.shape[1]):
-            counts[s, j] = _count(block_values[r, j], scale[j])
-
-
-@njit(cache=True)
-def _ring_window(counts, index, first, last):
-    """(indices, int16 counts) of the samples first..last held in the ring."""
-    n = counts.shape[0]
-    nc = counts.shape[1]
-    k = 0
-    for i in range(first, last + 1):
-        if index[i % n] == i:
-            k += 1
-    idx = np.empty(k, np.int64)
-    out = np.empty((k, nc), np.int16)
-    r = 0
-    for i in range(first, last + 1):
-        s = i % n
-        if index[s] != i:
-            continue
-        idx[r] = i
-        out[r] = counts[s]
-        r += 1
-    return idx, out
-
-
-def _counts_numpy(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """The plain-numpy twin of :func:`_count` over an array (rows x channels)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        v = values / scale
-    fin = np.isfinite(v)
-    return np.where(fin, np.clip(np.rint(np.where(fin, v, 0.0)), -32767, 32767), -32768).astype(np.int16)
-
-
-class RawRing:
-    """The last ``ticks`` samples of every channel by sample index, for alarm raw windows.
-
-    Kept as the frames' int16 counts (value = counts x scale, -32768 = not available): half the
-    memory of float32 (3.8 MiB for 35 s of 54 channels) and a window is a plain copy. One kernel
-    call a block on the 1 kHz path (~20 us a numpy call there when the caches went cold between
-    10 ms slices)."""
-
-    def __init__(self, n_channels: int, ticks: int, scale: np.ndarray | None = None):
-        self.counts = np.full((ticks, n_channels), -32768, np.int16)
-        self.index = np.full(ticks, -1, np.int64)
-        self.scale = np.ones(n_channels) if scale is None else np.asarray(scale, np.float64)
-        self.n = ticks
-
-    def add(self, block: TickBlock) -> None:
-        """Keep the block's samples."""
-        if block.values.dtype == np.float64 and block.sample_index.dtype == np.int64:
-            _ring_add(self.counts, self.index, self.scale, block.sample_index, block.values)
-        else:
-            self.add_numpy(block)
-
-    def add_numpy(self, block: TickBlock) -> None:
-        """The plain-numpy twin of :meth:`add`."""
-        idx = block.sample_index[-self.n :]
-        k = len(idx)
-        if k == 0:
-            return
-        slots = idx % self.n
-        self.counts[slots] = _counts_numpy(np.asarray(block.values[-self.n :], np.float64), self.scale)
-        self.index[slots] = idx
-
-    def window(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """(sample_index, int16 counts) of the samples of [first, last] still in the ring (one
-        kernel pass: no event-loop stall at an alarm capture)."""
-        if last < first:
-            return np.zeros(0, np.int64), np.empty((0, self.counts.shape[1]), np.int16)
-        return _ring_window(self.counts, self.index, int(first), int(last))
-
-    def window_numpy(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """The plain-numpy twin of :meth:`window`."""
-        want = np.arange(first, last + 1)
-        slots = want % self.n
-        ok = self.index[slots] == want
-        return want[ok], self.counts[slots[ok]]
-
-
 class Daemon:
     def __init__(self, cfg, shell, opts: Options):
         self.cfg = cfg
@@ -207,7 +103,7 @@ class Daemon:
         self.vehicle = cfg.vehicle
         self.vid = cfg.vehicle.id
         self.rate = float(cfg.can.sample_rate_hz)
-        self.stop_event: asyncio.Event | None = None
+        self.stop_event = asyncio.Event()  # set by SIGTERM/SIGINT, or when processing keeps failing
         self.notifier = Notifier.from_env()
         self.sources = []
         self.replay = None
@@ -225,26 +121,40 @@ class Daemon:
         self._last_active_json = None
         self.first_estimate_published_at = None
         self._first_key: str | None = None
-        # continuing after a restart (see _plan_continuation): the replay of the checkpoint's own
-        # recording drops the ticks up to its sample index; live frames get an index offset
+        # the recording a replay plays (see replay_identity): a checkpoint of it resumes after its sample
         self._replay_id = None
-        self._resume_after: int | None = None
-        self._index_floor: tuple[int, float | None] | None = None
-        self._index_offset = 0
-        self._first_block = True
+        self.pipeline: FramePipeline | None = None  # built by build()
+        self.t_start = time.monotonic()
+        self._clock_sync: bool | None = False
+        self._loop_lag = 0.0
+        self._health_t, self._health_cpu = self.t_start, sum(os.times()[:2])
 
     # -- building -----------------------------------------------------------------------------
-    def _build(self) -> None:
+    def build(self) -> None:
+        """The frame pipeline, the raw-window ring and what they need; no bus, Zenoh session,
+        outbox or event loop (so an in-process test can drive :meth:`on_frames` after it)."""
         cfg, d = self.cfg, self.shell.daemon
-        self.assembler = TickAssembler.from_config(cfg)
-        self.grid = BlockGrid.from_config(cfg)
+        self.pipeline = FramePipeline(self._new_processing(), build.assembler(cfg), build.grid(cfg),
+                                      on_block=self._on_block, on_diagnosis=self._on_diagnosis)
+        self.assembler = self.pipeline.assembler
+        self.grid = self.pipeline.grid
         self.codec = self.assembler.codec
-        factory = self.opts.core_factory
-        core = factory(cfg) if factory is not None else None
-        self.processing = Processing(cfg, core=core)
         self.n_channels = self.assembler.n_channels
         self._scale = np.concatenate([self.codec.layouts[b.name].scale for b in self.vehicle.bogies])
         self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate), self._scale)
+
+    def _new_processing(self) -> Processing:
+        factory = self.opts.core_factory
+        return build.processing(self.cfg, factory(self.cfg) if factory is not None else None)
+
+    @property
+    def processing(self) -> Processing:
+        """The pipeline's core, sensor monitor and diagnosis."""
+        return self.pipeline.processing
+
+    @processing.setter
+    def processing(self, proc: Processing) -> None:
+        self.pipeline.processing = proc
 
     def _warm_up(self) -> float:
         """Compile or load every numba kernel on throwaway objects before READY=1."""
@@ -289,8 +199,7 @@ class Daemon:
                 self.processing.load_state_dict(state)
             except Exception as e:  # noqa: BLE001 - any mismatch means: start fresh, say why
                 why = f"checkpoint does not fit this core ({type(e).__name__}: {e})"
-                factory = self.opts.core_factory
-                self.processing = Processing(self.cfg, core=factory(self.cfg) if factory is not None else None)
+                self.processing = self._new_processing()
         if why is None:
             self.restore_info = {"restored": True, "reason": None, "sample_index": meta.get("sample_index"),
                                  "written_utc": meta.get("written_utc")}
@@ -308,61 +217,14 @@ class Daemon:
         return {"path": str(p), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
 
     def _plan_continuation(self, meta: dict) -> None:
-        """After a restored checkpoint of sample S the stream continues after S.
-
-        Replay of the recording the checkpoint was made from (same path, size, mtime): the ticks up
-        to S are dropped (they are in the restored state) and, when the first kept tick is S + 1,
-        the block is not a reset, so the filters continue from their checkpointed state: a run
-        killed and restarted any number of times ends where an uninterrupted one does. Live (or
-        another recording): the 16-bit counters restart the assembler's index near 0, so the
-        first frame's index is moved by a multiple of 2^16 to the one nearest to S plus the
-        downtime (system clock; at least S + 1): indices never go back after a power cut."""
+        """After a restored checkpoint of sample S the stream continues after S: a replay of the
+        checkpoint's own recording resumes after S, anything else continues the sample index
+        (:meth:`FramePipeline.plan_continuation <locomon_edge.pipeline.driver.FramePipeline.plan_continuation>`)."""
         si = meta.get("sample_index")
         if si is None or int(si) < 0:
             return
-        si = int(si)
-        # the diagnosis instants go on from S (Processing starts counting at its first block)
-        self.processing.sample_index = si
-        self.processing.due()
-        if self._replay_id is not None and meta.get("replay") == self._replay_id:
-            self._resume_after = si
-            log.info("replay resumes after sample %d (the checkpoint's)", si)
-        else:
-            self._index_floor = (si, meta.get("written_utc"))
-
-    def _choose_index_offset(self, head: int) -> None:
-        floor, written = self._index_floor
-        self._index_floor = None
-        gap = 1
-        if written is not None:
-            gap = max(1, int(round((time.time() - float(written)) * self.rate)))
-        want = floor + gap
-        off = int(round((want - head) / 65536.0)) * 65536
-        while head + off <= floor:
-            off += 65536
-        self._index_offset = off
-        log.info("sample index continues after %d: counters offset by %d (%d x 2^16)", floor, off, off // 65536)
-
-    def _continue_index(self, blocks: list) -> list:
-        """Apply the restart continuation (see :meth:`_plan_continuation`) to assembled blocks."""
-        out = []
-        for b in blocks:
-            first_ever, self._first_block = self._first_block, False
-            if self._index_offset:
-                b = TickBlock(b.sample_index + self._index_offset, b.values, b.valid, b.status, b.reset)
-            if self._resume_after is not None:
-                s = self._resume_after
-                keep = b.sample_index > s
-                if not keep.any():
-                    continue
-                k0 = int(np.argmax(keep))
-                reset = b.reset
-                if k0 > 0 or first_ever:  # the block's reset flag is about a start already processed (or ours)
-                    reset = int(b.sample_index[k0]) != s + 1
-                b = TickBlock(b.sample_index[k0:], b.values[k0:], b.valid[k0:], b.status[k0:], bool(reset))
-                self._resume_after = None
-            out.append(b)
-        return out
+        same = self._replay_id is not None and meta.get("replay") == self._replay_id
+        self.pipeline.plan_continuation(int(si), meta.get("written_utc"), same)
 
     def _reconcile_alarms(self, book) -> int:
         """The outbox is the record of what the depot was told. Alarm events in it that are newer
@@ -390,11 +252,12 @@ class Daemon:
                 book.alarms[alarm.id] = alarm
                 book.next_sequence = max(book.next_sequence, seq + 1)
                 applied += 1
-                if ev.get("event") == "raised" and self._resume_after is not None:
+                resume_after = self.pipeline.resume_after
+                if ev.get("event") == "raised" and resume_after is not None:
                     d = self.shell.daemon
                     first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
                     last = first + int(d.raw_window_s * self.rate) - 1
-                    if last > self._resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
+                    if last > resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
                         self._pending_raw.append((int(rec["seq"]), first, last))
             if not page["more"]:
                 break
@@ -426,10 +289,7 @@ class Daemon:
                 "config_hash": self.cfg.config_hash, "vehicle": self.vid, **body}
 
     def utc_of(self, sample_index: int) -> float | None:
-        if self._utc_anchor is None:
-            return None
-        idx0, t0 = self._utc_anchor
-        return t0 + (sample_index - idx0) / self.rate
+        return self.pipeline.utc_of(sample_index)
 
     # -- the 1 kHz path ---------------------------------------------------------------------------
     def on_frames(self, batch, expected_bogie, arrival: tuple[float, float] | None = None) -> None:
@@ -442,33 +302,7 @@ class Daemon:
             arrival = (time.monotonic(), 0.0)
         self._frames_since += len(batch)
         try:
-            asm = self.assembler
-            blocks = asm.push(batch, expected_bogie, arrival)
-            head = asm.pushed_head if len(batch) else asm.head_index
-            if head is not None:
-                if self._index_floor is not None:
-                    self._choose_index_offset(head)
-                head += self._index_offset
-                if self._utc_anchor is None:
-                    self._utc_anchor = (head, float(batch.timestamp.max()))
-            if blocks and (self._resume_after is not None or self._index_offset):
-                blocks = self._continue_index(blocks)
-            blocks = self.grid.push(blocks)
-            if blocks:
-                proc, lat, lat_last = self.processing, self._latencies, self._latencies_last
-                for blk, first, last in self._at_diagnosis_instants(blocks):
-                    if blk.reset:
-                        self._utc_anchor = (head, float(batch.timestamp.max()))
-                    proc.step(blk)
-                    self.raw.add(blk)
-                    now = time.monotonic()
-                    a, a_last = asm.arrival_span(first, last)
-                    if a < now + 1.0:  # inf: no frame in the block (bridged only)
-                        lat.append(now - a)
-                        if a_last < now + 1.0:
-                            lat_last.append(now - a_last)
-                    if proc.due():
-                        self._diagnose()
+            self.pipeline.push(batch, expected_bogie, arrival, time.time())
             if self._pending_raw:
                 self._capture_raw()
             if self.first_estimate_published_at is None and self.link is not None and self.processing.sample_index >= 0:
@@ -482,27 +316,21 @@ class Daemon:
                 self.fatal = "processing keeps failing"
                 self.stop_event.set()
 
-    def _at_diagnosis_instants(self, blocks):
-        """Blocks cut at the diagnosis instants, so that a block merged from several grid cells
-        (a backlog, a max-speed replay) is diagnosed at the same samples as live frames are. A
-        block that cannot hold an instant before its last tick (instant m lies in
-        [m * interval, m * interval + grid - 1]) is passed as it is. Yields (block, first index,
-        last index)."""
-        iv, gr = self.processing.interval, self.grid.ticks
-        out = []
-        for blk in blocks:
-            idx = blk.sample_index
-            first, last = int(idx[0]), int(idx[-1])
-            if iv <= 0 or (last - 1) // iv < -(-(first - gr + 1) // iv):
-                out.append((blk, first, last))
-            else:
-                out.extend((b, int(b.sample_index[0]), int(b.sample_index[-1]))
-                           for b in split_at_diagnosis_instants(blk, iv, gr))
-        return out
+    def _on_block(self, blk, first: int, last: int) -> None:
+        """The pipeline stepped the core on ``blk`` (samples first..last): keep its samples for raw
+        windows and, for blocks of frames that arrived (not the end-of-recording tail), the latency."""
+        self.raw.add(blk)
+        if self.pipeline.flushing:
+            return
+        now = time.monotonic()
+        a, a_last = self.assembler.arrival_span(first, last)
+        if a < now + 1.0:  # inf: no frame in the block (bridged only)
+            self._latencies.append(now - a)
+            if a_last < now + 1.0:
+                self._latencies_last.append(now - a_last)
 
-    def _diagnose(self) -> None:
-        si = self.processing.sample_index
-        events = self.processing.diagnose(utc=self.utc_of(si))
+    def _on_diagnosis(self, events: list) -> None:
+        """The pipeline diagnosed: publish the alarm events (outbox first) and the active alarms."""
         for ev in events:
             self._publish_event(ev)
         if events:
@@ -760,9 +588,6 @@ class Daemon:
 
         loop = asyncio.get_running_loop()
         self.t_start = time.monotonic()
-        self.stop_event = asyncio.Event()
-        self._utc_anchor = None
-        self._loop_lag = 0.0
         self._clock_sync = False if self.opts.replay else clock_synchronised()
         self.notifier.status("compiling")
         if self.opts.replay:
@@ -770,7 +595,7 @@ class Daemon:
                 self._replay_id = self.replay_identity(self.opts.replay)
             except OSError:  # the replay source reports a missing file itself
                 self._replay_id = None
-        self._build()
+        self.build()
         warm = self._warm_up()
         log.info("kernels ready in %.2f s", warm)
         gc.collect()
@@ -795,8 +620,8 @@ class Daemon:
                 loop.add_signal_handler(sig, self.stop_event.set)
             self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
             if self.opts.replay:
-                bus_to_bogie = {bus_number(b.bus): i for i, b in enumerate(self.vehicle.bogies)}
-                self.replay = ReplaySource(self.opts.replay, self.on_frames, bus_to_bogie, self.opts.speed,
+                self.replay = ReplaySource(self.opts.replay, self.on_frames, build.bus_to_bogie(self.vehicle),
+                                           self.opts.speed,
                                            with_arrival=True)
             else:
                 for i, b in enumerate(self.vehicle.bogies):
@@ -826,15 +651,7 @@ class Daemon:
                 if t is not stop_wait and t.exception() is not None:
                     raise t.exception()
             if self.replay is not None and self.replay.done:
-                tail = self.assembler.flush()
-                if self._resume_after is not None or self._index_offset:
-                    tail = self._continue_index(tail)
-                for blk, _, _ in self._at_diagnosis_instants(self.grid.push(tail) + self.grid.flush()):
-                    self.processing.step(blk)
-                    self.raw.add(blk)
-                    if self.processing.due():
-                        self._diagnose()
-                self._diagnose()
+                self.pipeline.flush()
             return 1 if self.fatal else 0
         finally:
             self.notifier.stopping()

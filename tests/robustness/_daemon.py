@@ -3,8 +3,6 @@ session, no event loop running (callers drive ``on_frames``, ``_publish_event``,
 
 from __future__ import annotations
 
-import asyncio
-import time
 from pathlib import Path
 
 from locomon_edge.shell.outbox import Outbox
@@ -14,9 +12,6 @@ from locomon_edge.shell.runtime import Daemon, Options
 def offline_daemon(config, state_dir: Path) -> Daemon:
     shell = config.shell.with_state_dir(state_dir)
     d = Daemon(config, shell, Options(replay="test"))
-    d._build()
-    d.t_start = d._health_t = time.monotonic()
-    d._health_cpu, d._clock_sync, d._loop_lag, d._utc_anchor = 0.0, False, 0.0, None
-    d.stop_event = asyncio.Event()
+    d.build()
     d.outbox = Outbox(Path(state_dir) / "outbox.sqlite", shell.outbox)
     return d

@@ -1,7 +1,8 @@
 """Restarts and power cuts (issue 8, item 6): SIGKILL the live daemon at random moments of a replay,
 restart it on the same state directory, compare with an uninterrupted run (tools/power_cuts.py);
 and the pieces that make it continue: replay resume after the checkpoint's sample, live sample
-indices that never go back, alarm events newer than the checkpoint applied from the outbox."""
+indices that never go back (tests/locomon_edge/pipeline/test_driver.py), alarm events newer than the
+checkpoint applied from the outbox."""
 
 from __future__ import annotations
 
@@ -12,57 +13,8 @@ import numpy as np
 import pytest
 
 from locomon_edge.shell.runtime import Daemon, Options
-from locomon_edge.ticks import TickBlock
 
 from .conftest import simulate_to
-
-
-def _block(first: int, n: int, reset: bool, n_ch: int, nb: int = 2) -> TickBlock:
-    idx = np.arange(first, first + n, dtype=np.int64)
-    return TickBlock(idx, np.full((n, n_ch), float(first)), np.ones((n, nb), bool), np.zeros((n, nb), np.uint8), reset)
-
-
-@pytest.fixture(scope="module")
-def daemon(config):
-    d = Daemon(config, config.shell, Options())
-    d._build()
-    return d
-
-
-def test_replay_resume_drops_the_checkpointed_ticks_and_continues_without_reset(daemon):
-    d = daemon
-    d._first_block, d._index_offset, d._resume_after = True, 0, 149
-    n_ch = d.n_channels
-    out = d._continue_index([_block(100, 30, True, n_ch), _block(130, 40, False, n_ch)])
-    assert [int(b.sample_index[0]) for b in out] == [150]  # 100..149 dropped (in the checkpoint)
-    assert out[0].reset is False  # the filters continue from the checkpointed state
-    assert len(out[0]) == 20 and d._resume_after is None
-    later = d._continue_index([_block(170, 10, True, n_ch)])  # a real reset later is kept
-    assert later[0].reset is True and int(later[0].sample_index[0]) == 170
-    # a recording whose first tick after the checkpoint is not S + 1 (a gap) restarts the filters
-    d._first_block, d._resume_after = True, 149
-    out = d._continue_index([_block(160, 10, True, n_ch)])
-    assert out[0].reset is True and int(out[0].sample_index[0]) == 160
-
-
-def test_live_indices_continue_after_the_checkpoint(daemon):
-    """After a power cut the 16-bit counters restart the assembler near 0; the first frame's index
-    moves by a multiple of 2^16 to the one nearest the checkpoint's sample plus the downtime."""
-    d = daemon
-    floor = 5 * 65536 + 40_000
-    d._first_block, d._resume_after = True, None
-    d._index_floor = (floor, time.time() - 3.0)  # written 3 s ago: expect about floor + 3000
-    head = (floor + 3000) % 65536
-    d._choose_index_offset(head)
-    assert d._index_floor is None and d._index_offset % 65536 == 0
-    assert head + d._index_offset == floor + 3000
-    out = d._continue_index([_block(head, 10, True, d.n_channels)])
-    assert int(out[0].sample_index[0]) == floor + 3000 and out[0].reset is True  # a gap: filters restart
-    # an unknown downtime (or a clock that went back) still gives an index after the checkpoint
-    d._index_floor = (floor, time.time() + 1e4)
-    d._choose_index_offset(7)
-    assert floor < 7 + d._index_offset <= floor + 65536
-    d._index_offset = 0
 
 
 def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(config, tmp_path):
@@ -74,7 +26,7 @@ def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(conf
 
     shell = config.shell.with_state_dir(tmp_path)
     d = Daemon(config, shell, Options())
-    d._build()
+    d.build()
     book = d.processing.diagnoser.book
     assert book.next_sequence == 1 and not book.alarms
     other = AlarmBook(config.vehicle.id)
@@ -95,7 +47,7 @@ def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(conf
             d.outbox.append("alarm", "alarms/events", d.envelope("alarm_event", event=ev.to_dict()), 0)
         d.outbox.flush()
         d.restore_info = {"restored": True}
-        d._resume_after = 4000  # a resumed replay: the window of the alarm at 5000 can be captured again
+        d.pipeline.resume_after = 4000  # a resumed replay: the window of the alarm at 5000 can be captured again
         d._resume_alarm_numbering()
     finally:
         d.outbox.close()
@@ -105,7 +57,7 @@ def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(conf
     assert [p[0] for p in d._pending_raw] == [2]  # outbox seq of the raised event lost its raw window
     # a deliberate fresh start (--fresh): only the numbering moves on
     d2 = Daemon(config, shell, Options(fresh=True))
-    d2._build()
+    d2.build()
     d2.restore_info = {"restored": False, "reason": "--fresh"}
     d2.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
     try:
@@ -115,7 +67,7 @@ def test_alarm_events_newer_than_the_checkpoint_are_applied_from_the_outbox(conf
     assert not d2.processing.diagnoser.book.alarms and d2.processing.diagnoser.book.next_sequence == upd.sequence + 1
     # a power cut before the first checkpoint: the book takes every alarm the outbox knows
     d3 = Daemon(config, shell, Options())
-    d3._build()
+    d3.build()
     d3.restore_info = {"restored": False, "reason": "no checkpoint"}
     d3.outbox = Outbox(tmp_path / "outbox.sqlite", shell.outbox)
     try:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from locomon_edge.shell.processing import Processing
+from locomon_edge.pipeline.processing import Processing
 from locomon_edge.ticks import TickBlock
 
 FAULT_S = (10.0, 17.0)

@@ -22,7 +22,7 @@ for m in [m for m in sys.modules if m == "cantools" or m.startswith("cantools.")
     del sys.modules[m]
 sys.modules["cantools"] = None          # from here on an import of cantools fails
 d = Daemon(cfg, cfg.shell, Options(replay="x"))
-d._build()
+d.build()
 d._warm_up()                            # every kernel compiled or loaded, one block through the chain
 import numba.np.arraymath as am
 bad = sorted(m for m in sys.modules if sys.modules[m] is not None and m.split(".")[0] in

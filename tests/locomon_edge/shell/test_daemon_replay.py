@@ -14,7 +14,7 @@ from locomon_edge.canlog import iter_frame_batches
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
 from locomon_edge.shell.checkpoint import read_checkpoint
-from locomon_edge.shell.processing import Processing
+from locomon_edge.pipeline.processing import Processing
 from locomon_edge.shell.runtime import estimate_dict
 from locomon_edge.ticks import BlockGrid, TickAssembler, split_at_diagnosis_instants
 

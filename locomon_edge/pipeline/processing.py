@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from ..diagnosis import Diagnoser, SensorMonitor
+
 log = logging.getLogger(__name__)
 
 
@@ -37,14 +39,9 @@ class Processing:
         self.sensors = None
         self.report = None
         if diagnose:
-            try:
-                from ..diagnosis import Diagnoser, SensorMonitor
-
-                self.diagnoser = Diagnoser(config)
-                self.sensors = SensorMonitor(config.diagnosis.sensors, config.vehicle, config.can.sample_rate_hz,
-                                             channel_modules=self.diagnoser.channel_modules)
-            except ImportError as e:  # diagnosis not in this build
-                log.warning("diagnosis unavailable (%s): no alarms", e)
+            self.diagnoser = Diagnoser(config)
+            self.sensors = SensorMonitor(config.diagnosis.sensors, config.vehicle, config.can.sample_rate_hz,
+                                         channel_modules=self.diagnoser.channel_modules)
         if diagnosis_interval_ticks is None:  # one second of samples
             diagnosis_interval_ticks = int(round(float(config.can.sample_rate_hz)))
         self.interval = int(diagnosis_interval_ticks)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from locomon_edge.shell.runtime import RawRing
+from locomon_edge.pipeline.raw_ring import RawRing, _ring_add, _ring_window
 from locomon_edge.ticks import TickBlock
+from tests.oracles.raw_ring import ring_add_numpy, ring_window_numpy
 
 
 def test_ring_returns_the_counts_of_the_window_still_held():
@@ -54,10 +55,8 @@ def test_ring_wraps_inside_a_block_and_keeps_gaps_out():
 
 
 def test_ring_kernel_matches_its_numpy_twin():
-    """RawRing.add (one kernel call) and add_numpy (slice copies) leave identical rings: blocks
+    """RawRing.add (one kernel call) and its numpy twin (slice copies) leave identical rings: blocks
     wrapping the ring, a gap, a block longer than the ring, NaNs, shuffled indices."""
-    from locomon_edge.shell.runtime import _ring_add
-
     rng = np.random.default_rng(8)
     scale = np.full(4, 0.003)
     a, b = RawRing(4, 97, scale), RawRing(4, 97, scale)
@@ -69,7 +68,7 @@ def test_ring_kernel_matches_its_numpy_twin():
         blk = TickBlock(idx.astype(np.int64), values[idx], np.ones((len(idx), 2), bool),
                         np.zeros((len(idx), 2), np.uint8), False)
         a.add(blk)
-        b.add_numpy(blk)
+        ring_add_numpy(b, blk)
     np.testing.assert_array_equal(a.index, b.index)
     np.testing.assert_array_equal(a.counts, b.counts)
     assert a.counts.dtype == np.int16 and (a.index >= 0).all()
@@ -81,10 +80,8 @@ def test_ring_kernel_matches_its_numpy_twin():
 
 
 def test_window_kernel_matches_its_numpy_twin():
-    """RawRing.window (one kernel pass) = window_numpy (chunked numpy): partly overwritten and
+    """RawRing.window (one kernel pass) = its numpy twin (chunked numpy): partly overwritten and
     missing samples, NaN/inf, values beyond the int16 range, halves rounded to even."""
-    from locomon_edge.shell.runtime import _ring_window
-
     rng = np.random.default_rng(9)
     scale = np.array([0.01, 0.003, 0.02, 0.5])
     ring = RawRing(4, 500, scale)
@@ -98,7 +95,7 @@ def test_window_kernel_matches_its_numpy_twin():
         ring.add(TickBlock(idx, values[a : a + 10], np.ones((10, 2), bool), np.zeros((10, 2), np.uint8), False))
     for first, last in ((750, 1299), (0, 1299), (1200, 1210), (1250, 1400), (10, 5)):
         i1, c1 = ring.window(first, last)
-        i2, c2 = ring.window_numpy(first, last)
+        i2, c2 = ring_window_numpy(ring, first, last)
         np.testing.assert_array_equal(i1, i2)
         np.testing.assert_array_equal(c1, c2)
         assert c1.dtype == np.int16 and i1.dtype == np.int64
