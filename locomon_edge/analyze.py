@@ -91,25 +91,15 @@ def table_blocks(path: Path, vehicle, fs_hz: float, block_ticks: int):
     return n, gen()
 
 
-def log_blocks(path: Path, cfg, block_ticks: int):
-    """(approximate n_ticks, iterator of TickBlock) from a CAN log through the daemon's path."""
+def log_batches(path: Path, block_ticks: int):
+    """(approximate n_ticks, iterator of FrameBatch) from a CAN log, ``4 * block_ticks`` frames a
+    batch."""
     from .canlog import iter_frame_batches
-    from .frames import FrameCodec
-    from .ticks import TickAssembler
 
-    codec = FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)
-    asm = TickAssembler(codec, cfg.vehicle, cfg.can.sample_rate_hz)
     size = path.stat().st_size
     # rough tick estimate for the progress bar: BLF ~ 60 bytes a frame compressed, text ~ 150
     per_tick = {".blf": 115.0, ".asc": 330.0, ".log": 300.0}.get(path.suffix, 200.0)
-    n_est = int(size / per_tick)
-
-    def gen():
-        for batch in iter_frame_batches(path, batch_size=4 * block_ticks):
-            yield from asm.push(batch)
-        yield from asm.flush()
-
-    return n_est, gen(), asm
+    return int(size / per_tick), iter_frame_batches(path, batch_size=4 * block_ticks)
 
 
 # ----------------------------------------------------------------------------------------
@@ -176,65 +166,65 @@ class _Progress:
             self.bar.close()
 
 
-def run_core(core, blocks, n_total: int, progress: bool = True, history_every_ticks: int = 100, motions=False,
-             processing=None, events: list | None = None):
-    """Feed blocks to the core; returns (t_hist, est_hist {(bogie, module, name): array}, n_ticks).
+class History:
+    """The estimate history of a run: the core's estimate values every ``every_ticks`` ticks and
+    at the end, against the time since the first tick; a progress bar over ``n_total`` ticks."""
 
-    With ``processing`` (the daemon's chain: core + sensor monitor + diagnosis, see
-    locomon_edge.pipeline.processing) the blocks go through it, the diagnosis runs at the same
-    sample instants as in the daemon, and its alarm events are appended to ``events``."""
-    import numpy as np
+    def __init__(self, core, n_total: int, progress: bool = True, every_ticks: int = 100):
+        self.core = core
+        self.every = every_ticks
+        self.fs = core.fs_hz
+        self.bar = _Progress(n_total, progress)
+        self.t_hist: list[float] = []
+        self.rows: list = []
+        self.since = 0
+        self.n = 0
+        self.first = None
 
-    if processing is not None:
-        from .ticks import BlockGrid, split_at_diagnosis_instants
+    def add(self, k: int, last: int) -> None:
+        """``k`` more ticks, the last of them ``last``, are in the core's state."""
+        if self.first is None:
+            self.first = last - k + 1
+        self.n += k
+        self.since += k
+        self.bar.update(k)
+        if self.since >= self.every:
+            self.since = 0
+            self.t_hist.append((last - self.first + 1) / self.fs)
+            self.rows.append(self.core.estimate_values())  # the estimates' values, without their records
 
-        grid = BlockGrid.from_config(processing.config).ticks
-        blocks = (part for blk in blocks for part in split_at_diagnosis_instants(blk, processing.interval, grid))
-    bar = _Progress(n_total, progress)
-    t_hist: list[float] = []
-    rows: list = []
-    since = 0
-    fs = core.fs_hz
-    n = 0
-    first = None
+    def add_block(self, blk) -> None:
+        if len(blk):
+            self.add(len(blk), int(blk.sample_index[-1]))
+
+    def finish(self):
+        """(t_hist, est_hist {(bogie, module, name): array}, n_ticks)."""
+        import numpy as np
+
+        self.bar.close()
+        if self.since or not self.t_hist:
+            self.t_hist.append(self.n / self.fs)
+            self.rows.append(self.core.estimate_values())
+        table = np.array(self.rows)
+        hist = {k: np.ascontiguousarray(table[:, i]) for i, k in enumerate(self.core.estimate_keys())}
+        return np.array(self.t_hist), hist, self.n
+
+
+def run_core(core, blocks, n_total: int, progress: bool = True, history_every_ticks: int = 100, motions=False):
+    """Feed blocks straight to the core (``motions``: (index, signals, valid) triples to
+    ``step_motions``); returns (t_hist, est_hist {(bogie, module, name): array}, n_ticks). The
+    daemon's chain (sensor monitor, diagnosis) is :class:`~locomon_edge.pipeline.FramePipeline`."""
+    hist = History(core, n_total, progress, history_every_ticks)
     for blk in blocks:
         if motions:
             idx, sig, valid = blk
             core.step_motions(idx, sig, valid)
-            k = len(idx)
-            last = int(idx[-1])
-        elif processing is not None:
-            k = len(blk)
-            if k == 0:
-                continue
-            processing.step(blk)
-            if processing.due():
-                evs = processing.diagnose()
-                if events is not None:
-                    events.extend(evs)
-            last = int(blk.sample_index[-1])
+            if len(idx):
+                hist.add(len(idx), int(idx[-1]))
         else:
             core.step(blk)
-            k = len(blk)
-            if k == 0:
-                continue
-            last = int(blk.sample_index[-1])
-        if first is None:
-            first = last - k + 1
-        n += k
-        since += k
-        bar.update(k)
-        if since >= history_every_ticks:
-            since = 0
-            t_hist.append((last - first + 1) / fs)
-            rows.append(core.estimate_values())  # the estimates' values, without their records
-    bar.close()
-    if since or not t_hist:
-        t_hist.append(n / fs)
-        rows.append(core.estimate_values())
-    table = np.array(rows)
-    hist = {k: np.ascontiguousarray(table[:, i]) for i, k in enumerate(core.estimate_keys())}
-    return np.array(t_hist), hist, n
+            hist.add_block(blk)
+    return hist.finish()
 
 
 def settling_time(t, series, nominal: float, band: float = SETTLE_BAND) -> float | None:
@@ -334,10 +324,14 @@ def build_report(core, cfg, t_hist, hist, n_ticks, input_path, truth=None, extra
 
 def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int = 200, progress: bool = True):
     """Run the core over INPUT; returns (report, t_hist, hist)."""
+    import numpy as np
+
     from .core import MonitoringCore
     from .errors import InputError
-
-    import numpy as np
+    from .pipeline import build
+    from .pipeline.driver import FramePipeline
+    from .pipeline.processing import Processing
+    from .ticks import TickAssembler
 
     input_path = Path(input_path)
     if not input_path.is_file():
@@ -345,26 +339,36 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
     core = MonitoringCore(cfg)
     extra = {}
     suffix = input_path.suffix.lower()
-    if suffix in (".npz", ".csv"):
-        n_total, blocks = table_blocks(input_path, cfg.vehicle, cfg.can.sample_rate_hz, block_ticks)
-        asm = None
-    elif suffix in (".blf", ".asc", ".log"):
-        n_total, blocks, asm = log_blocks(input_path, cfg, block_ticks)
-    else:
+    if suffix not in (".npz", ".csv", ".blf", ".asc", ".log"):
         raise InputError(f"{input_path}: unknown input type {suffix!r} (expected .blf, .asc, .log, .npz or .csv)")
     seen = np.zeros(len(cfg.vehicle.channels_all), bool)
 
-    def watched(gen):
-        for blk in gen:
-            if len(blk):
-                seen[:] |= np.isfinite(blk.values).any(axis=0)
-            yield blk
+    def watch(blk, first, last):  # the channels that carried a value
+        seen[:] |= np.isfinite(blk.values).any(axis=0)
 
-    from .pipeline.processing import Processing
-
+    # the daemon's chain (core + sensor monitor + diagnosis at the daemon's sample instants) on the
+    # blocks as assembled (not the daemon's 10 ms grid); alarm events without UTC
     processing = Processing(cfg, core=core)
-    events: list = []
-    t_hist, hist, n = run_core(core, watched(blocks), n_total, progress, processing=processing, events=events)
+    asm = None
+    if suffix in (".blf", ".asc", ".log"):
+        asm = TickAssembler(build.codec(cfg), cfg.vehicle, cfg.can.sample_rate_hz)
+    pipe = FramePipeline(processing, asm, None, cell_ticks=build.grid(cfg).ticks, on_block=watch,
+                         stamp_utc=False)
+    if asm is None:
+        n_total, blocks = table_blocks(input_path, cfg.vehicle, cfg.can.sample_rate_hz, block_ticks)
+    else:
+        n_total, batches = log_batches(input_path, block_ticks)
+    history = History(core, n_total, progress)
+    pipe.after_block = history.add_block
+    if asm is None:
+        for blk in blocks:
+            pipe.push_blocks([blk])
+    else:
+        for batch in batches:
+            pipe.push(batch)
+    pipe.flush(final_diagnosis=False)
+    t_hist, hist, n = history.finish()
+    events = pipe.events
     # the alarms the daemon would have raised on the same frames: every event, and the final state
     extra["alarms"] = [ev.to_dict() for ev in events]
     extra["active_alarms"] = [a.to_dict() for a in processing.alarms()]

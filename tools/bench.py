@@ -296,6 +296,68 @@ def bench_core(table: Path, quick: bool) -> dict:
     return out
 
 
+class _TimedAssembler:
+    """A tick assembler whose ``push`` adds its thread CPU time to ``t["assembler"]``."""
+
+    def __init__(self, asm, t: dict, clock):
+        self.asm, self.t, self.clock = asm, t, clock
+
+    def push(self, batch, expected_bogie=-1, arrival=None):
+        t0 = self.clock()
+        blocks = self.asm.push(batch, expected_bogie, arrival)
+        self.t["assembler"] += self.clock() - t0
+        return blocks
+
+    def flush(self):
+        return self.asm.flush()
+
+    @property
+    def pushed_head(self):
+        return self.asm.pushed_head
+
+    @property
+    def head_index(self):
+        return self.asm.head_index
+
+
+class _TimedProcessing:
+    """Processing with its stages timed apart (thread CPU time into ``t``): the core's step, the
+    sensor monitor, the diagnosis. The step is Processing.step without the sensor-fault masking and
+    roll-back (no sensor fault in the benchmark's recording)."""
+
+    def __init__(self, proc, t: dict, clock):
+        self.proc, self.t, self.clock = proc, t, clock
+        self.config, self.interval = proc.config, proc.interval
+        self.ticks = 0
+
+    @property
+    def sample_index(self) -> int:
+        return self.proc.sample_index
+
+    def step(self, blk) -> None:
+        proc, clock = self.proc, self.clock
+        t0 = clock()
+        proc.core.step(blk)
+        t1 = clock()
+        if proc.sensors is not None:
+            proc.report = proc.sensors.process(blk)
+        proc.sample_index = int(blk.sample_index[-1])
+        proc.invalidate()
+        t2 = clock()
+        self.t["core"] += t1 - t0
+        self.t["sensor_monitor"] += t2 - t1
+        self.ticks += len(blk)
+
+    def due(self) -> bool:
+        return self.proc.due()
+
+    def diagnose(self, utc=None) -> list:
+        t0 = self.clock()
+        events = self.proc.diagnose(utc=utc)
+        self.t["diagnosis"] += self.clock() - t0
+        return events
+
+
 def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500) -> dict:
     """The daemon's per-frame path in this process, in the replay's 10 ms slices: CPU ms per second
     of data in the tick assembler (CRC, decode, alignment), the core, the sensor monitor and the
@@ -308,8 +370,7 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500)
     and ``daemon_cpu_pct``."""
     from locomon_edge.canlog import iter_frame_batches
     from locomon_edge.config import load_config
-    from locomon_edge.pipeline.processing import Processing
-    from locomon_edge.ticks import TickAssembler
+    from locomon_edge.pipeline import FramePipeline, build, expected_bogie
 
     cfg = load_config(CONFIG)
     slices = []
@@ -321,16 +382,16 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500)
             if end > start:
                 slices.append(batch.take(slice(start, end)))
                 start = end
-    warm = TickAssembler.from_config(cfg)
+    warm = build.assembler(cfg)
     warm.warm_up()
+    bus_to_bogie = build.bus_to_bogie(cfg.vehicle)
 
     def run(parts, pace_s: float):
-        asm = TickAssembler.from_config(cfg)
-        proc = Processing(cfg)
         t = {"assembler": 0.0, "core": 0.0, "sensor_monitor": 0.0, "diagnosis": 0.0}
-        ticks = 0
         clock = time.thread_time
-        core, sensors = proc.core, proc.sensors
+        proc = _TimedProcessing(build.processing(cfg), t, clock)
+        asm = _TimedAssembler(build.assembler(cfg), t, clock)
+        pipe = FramePipeline(proc, asm, build.grid(cfg))
         due = time.perf_counter()
         for part in parts:
             if pace_s:
@@ -338,27 +399,8 @@ def bench_daemon_path(blf: Path, slice_s: float = 0.01, paced_slices: int = 500)
                 wait = due - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)
-            exp = np.where(part.channel == 0, 0, np.where(part.channel == 1, 1, -1)).astype(np.int64)
-            t0 = clock()
-            blocks = asm.push(part, exp)
-            t["assembler"] += clock() - t0
-            for blk in blocks:
-                t0 = clock()
-                core.step(blk)
-                t1 = clock()
-                if sensors is not None:
-                    proc.report = sensors.process(blk)
-                proc.sample_index = int(blk.sample_index[-1])
-                proc.invalidate()
-                t2 = clock()
-                t["core"] += t1 - t0
-                t["sensor_monitor"] += t2 - t1
-                ticks += len(blk)
-                if proc.due():
-                    t0 = clock()
-                    proc.diagnose()
-                    t["diagnosis"] += clock() - t0
-        return t, ticks / float(cfg.can.sample_rate_hz)
+            pipe.push(part, expected_bogie(part.channel, bus_to_bogie))
+        return t, proc.ticks / float(cfg.can.sample_rate_hz)
 
     t, seconds = run(slices, 0.0)
     out = {f"daemon_path_{k}_ms_per_s": v / seconds * 1e3 for k, v in t.items()}

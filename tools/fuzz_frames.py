@@ -86,46 +86,40 @@ class RunResult:
 
 
 class Chain:
-    """What :meth:`Daemon.on_frames` does, without the loop: assembler -> grid -> processing,
+    """The daemon's chain without the loop (:class:`~locomon_edge.pipeline.FramePipeline` built as
+    the daemon builds it): assembler -> grid -> cuts at the diagnosis instants -> processing,
     diagnosis on sample time."""
 
     def __init__(self, cfg, diagnose: bool = True, processing=None):
-        from locomon_edge.canlog import bus_number
-        from locomon_edge.pipeline.processing import Processing
-        from locomon_edge.ticks import BlockGrid, TickAssembler
+        from locomon_edge.pipeline import build
 
         self.cfg = cfg
-        self.assembler = TickAssembler.from_config(cfg)
-        self.grid = BlockGrid.from_config(cfg)
-        self.processing = processing or Processing(cfg, diagnose=diagnose)
-        self.bus_to_bogie = {bus_number(b.bus): i for i, b in enumerate(cfg.vehicle.bogies)}
-        self.events: list = []
+        self.processing = processing or build.processing(cfg, diagnose=diagnose)
+        self.pipeline = build.pipeline(cfg, self.processing, on_block=self._stepped)
+        self.assembler = self.pipeline.assembler
+        self.grid = self.pipeline.grid
+        self.bus_to_bogie = build.bus_to_bogie(cfg.vehicle)
+        self.events = self.pipeline.events
         self.blocks = 0
         self.resets = 0
         self.on_block = None  # optional callback(block) after each step
 
     def expected(self, channel: np.ndarray) -> np.ndarray:
-        out = np.full(channel.shape, -1, np.int64)
-        for bus, bi in self.bus_to_bogie.items():
-            out[channel == bus] = bi
-        return out
+        from locomon_edge.pipeline import expected_bogie
 
-    def _step(self, blocks) -> None:
-        for blk in blocks:
-            self.blocks += 1
-            self.resets += int(blk.reset)
-            self.processing.step(blk)
-            if self.on_block is not None:
-                self.on_block(blk)
-            if self.processing.due():
-                self.events.extend(self.processing.diagnose())
+        return expected_bogie(channel, self.bus_to_bogie)
+
+    def _stepped(self, blk, first: int, last: int) -> None:
+        self.blocks += 1
+        self.resets += int(blk.reset)
+        if self.on_block is not None:
+            self.on_block(blk)
 
     def push(self, batch: FrameBatch) -> None:
-        self._step(self.grid.push(self.assembler.push(batch, self.expected(batch.channel))))
+        self.pipeline.push(batch, self.expected(batch.channel))
 
     def finish(self) -> None:
-        self._step(self.grid.push(self.assembler.flush()) + self.grid.flush())
-        self.events.extend(self.processing.diagnose())
+        self.pipeline.flush()
 
     def result(self, seconds: float = 0.0, frames: int = 0) -> RunResult:
         rep = self.processing.report

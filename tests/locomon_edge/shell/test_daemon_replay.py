@@ -13,38 +13,30 @@ import pytest
 from locomon_edge.canlog import iter_frame_batches
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
+from locomon_edge.pipeline import build, expected_bogie
 from locomon_edge.shell.checkpoint import read_checkpoint
-from locomon_edge.pipeline.processing import Processing
 from locomon_edge.shell.runtime import estimate_dict
-from locomon_edge.ticks import BlockGrid, TickAssembler, split_at_diagnosis_instants
 
 from .conftest import config_copy, daemon_cmd, daemon_env, free_port, start_daemon, synthetic_recording
 
 pytestmark = pytest.mark.slow
 
 
-def direct_run(config, log, batch_size=512, grid_ticks=10):
-    """The daemon's chain without the daemon: canlog -> TickAssembler.from_config -> BlockGrid ->
-    MonitoringCore, fed in the replay source's batches (so the core sees the same blocks)."""
-    asm = TickAssembler.from_config(config)
-    grid = BlockGrid(grid_ticks)
+def direct_run(config, log, batch_size=512):
+    """The daemon's chain without the daemon: canlog -> the daemon's FramePipeline (assembler,
+    10 ms grid, cuts at the diagnosis instants) -> MonitoringCore, fed in the replay source's
+    batches (so the core sees the same blocks); no diagnosis."""
     core = MonitoringCore(config)
-    n = 0
-    interval = Processing(config, core=core, diagnose=False).interval  # the daemon's (1 s of samples)
-    assert interval == int(config.can.sample_rate_hz)
-
-    def cut(blocks):  # the daemon also cuts merged blocks at its diagnosis instants
-        for blk in blocks:
-            yield from split_at_diagnosis_instants(blk, interval, grid_ticks)
-
+    proc = build.processing(config, core, diagnose=False)
+    assert proc.interval == int(config.can.sample_rate_hz)  # the daemon's (1 s of samples)
+    ticks = []
+    pipe = build.pipeline(config, proc, on_block=lambda blk, first, last: ticks.append(len(blk)))
+    assert pipe.grid.ticks == 10
+    bus_to_bogie = build.bus_to_bogie(config.vehicle)
     for batch in iter_frame_batches(log, batch_size):
-        for blk in cut(grid.push(asm.push(batch))):
-            core.step(blk)
-            n += len(blk)
-    for blk in cut(grid.push(asm.flush()) + grid.flush()):
-        core.step(blk)
-        n += len(blk)
-    return core, asm, n
+        pipe.push(batch, expected_bogie(batch.channel, bus_to_bogie))
+    pipe.flush(final_diagnosis=False)
+    return core, pipe.assembler, sum(ticks)
 
 
 def _report_estimates(report: dict) -> list[dict]:
