@@ -25,7 +25,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", type=Path, default=None, help="write paper-style figures (PNG) into this directory")
     p.add_argument("--layout", choices=["paper", "recommended"], default=None,
                    help="sensor layout to analyse with (default: the config's)")
-    p.add_argument("--block-ticks", type=int, default=200, help="ticks per core.step call (default 200)")
+    p.add_argument("--block-ticks", type=int, default=200,
+                   help="ticks per core step (default 200): a channel table is stepped in blocks of N; a CAN log "
+                        "is read 4 N frames at a time and stepped on the blocks each read completes")
+    p.add_argument("--grid-ticks", type=int, default=None,
+                   help="cut the blocks on a grid of N ticks of the sample clock, as the daemon does (its "
+                        "daemon.block_ms of samples: 10 at 1 kHz gives the daemon's blocks); default: no grid")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -322,16 +327,18 @@ def build_report(core, cfg, t_hist, hist, n_ticks, input_path, truth=None, extra
     return report
 
 
-def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int = 200, progress: bool = True):
-    """Run the core over INPUT; returns (report, t_hist, hist)."""
+def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int = 200, progress: bool = True,
+            grid_ticks: int | None = None):
+    """Run the daemon's chain over INPUT; returns (report, t_hist, hist). ``grid_ticks``: step the
+    core on blocks cut on this grid of the sample clock (see ``--grid-ticks``)."""
     import numpy as np
 
     from .core import MonitoringCore
     from .errors import InputError
     from .pipeline import build
-    from .pipeline.driver import FramePipeline
+    from .pipeline.driver import FramePipeline, expected_bogie
     from .pipeline.processing import Processing
-    from .ticks import TickAssembler
+    from .ticks import BlockGrid
 
     input_path = Path(input_path)
     if not input_path.is_file():
@@ -346,13 +353,19 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
     def watch(blk, first, last):  # the channels that carried a value
         seen[:] |= np.isfinite(blk.values).any(axis=0)
 
-    # the daemon's chain (core + sensor monitor + diagnosis at the daemon's sample instants) on the
-    # blocks as assembled (not the daemon's 10 ms grid); alarm events without UTC
+    # the daemon's chain (its assembler with the gap policy of daemon:, the frames' buses checked
+    # against their bogies, core + sensor monitor + diagnosis at the daemon's sample instants) on
+    # the blocks as assembled (not the daemon's 10 ms grid); alarm events without UTC
     processing = Processing(cfg, core=core)
     asm = None
     if suffix in (".blf", ".asc", ".log"):
-        asm = TickAssembler(build.codec(cfg), cfg.vehicle, cfg.can.sample_rate_hz)
-    pipe = FramePipeline(processing, asm, None, cell_ticks=build.grid(cfg).ticks, on_block=watch,
+        asm = build.assembler(cfg)
+    if grid_ticks is not None and grid_ticks < 1:
+        raise InputError(f"--grid-ticks must be >= 1 (got {grid_ticks})")
+    if block_ticks < 1:
+        raise InputError(f"--block-ticks must be >= 1 (got {block_ticks})")
+    grid = BlockGrid(grid_ticks) if grid_ticks is not None else None
+    pipe = FramePipeline(processing, asm, grid, cell_ticks=build.grid(cfg).ticks, on_block=watch,
                          stamp_utc=False)
     if asm is None:
         n_total, blocks = table_blocks(input_path, cfg.vehicle, cfg.can.sample_rate_hz, block_ticks)
@@ -364,8 +377,9 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
         for blk in blocks:
             pipe.push_blocks([blk])
     else:
+        bus_to_bogie = build.bus_to_bogie(cfg.vehicle)
         for batch in batches:
-            pipe.push(batch)
+            pipe.push(batch, expected_bogie(batch.channel, bus_to_bogie))
     pipe.flush(final_diagnosis=False)
     t_hist, hist, n = history.finish()
     events = pipe.events
@@ -465,7 +479,7 @@ def main(args: argparse.Namespace) -> int:
     overrides = {"sensors.layout": args.layout} if args.layout else None
     cfg = load_config(args.config, overrides)
     truth = load_truth(args.truth) if args.truth else None
-    report, t_hist, hist = analyze(args.input, cfg, truth, args.block_ticks, not args.no_progress)
+    report, t_hist, hist = analyze(args.input, cfg, truth, args.block_ticks, not args.no_progress, args.grid_ticks)
     write_report(report, args.report)
     if args.plots:
         plot_report(report, t_hist, hist, args.plots)

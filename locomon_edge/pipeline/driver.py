@@ -55,9 +55,9 @@ class FramePipeline:
     """Frames in, stepped core and diagnosis events out (see the module docstring).
 
     ``grid``: a :class:`~locomon_edge.ticks.BlockGrid` (the daemon's fixed cells of the sample
-    clock), or None to step the core on the blocks as they come (``analyze``'s larger blocks);
-    then ``cell_ticks`` is the grid the diagnosis instants are placed on (the daemon's, so that
-    offline and live diagnose the same samples). ``stamp_utc``: diagnose with the UTC of the
+    clock), or None to step the core on the blocks as they come (``analyze``'s larger blocks).
+    ``cell_ticks``: the grid the diagnosis instants are placed on (default: ``grid``'s; give the
+    daemon's so that offline and live diagnose the same samples). ``stamp_utc``: diagnose with the UTC of the
     sample (from the frames' timestamps, see :meth:`utc_of`) or with None."""
 
     def __init__(self, processing, assembler=None, grid=None, *, cell_ticks: int | None = None,
@@ -66,9 +66,9 @@ class FramePipeline:
         self.processing = processing
         self.assembler = assembler
         self.grid = grid
-        if grid is not None:
-            cell_ticks = grid.ticks
-        self.cell_ticks = max(1, int(cell_ticks or 1))
+        if cell_ticks is None:
+            cell_ticks = grid.ticks if grid is not None else 1
+        self.cell_ticks = max(1, int(cell_ticks))
         self.on_block = on_block
         self.on_diagnosis = on_diagnosis
         self.after_block = after_block

@@ -13,6 +13,7 @@ import pytest
 from locomon_edge.canlog import iter_frame_batches
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
+from locomon_edge.frames import FrameCodec
 from locomon_edge.pipeline import build, expected_bogie
 from locomon_edge.shell.checkpoint import read_checkpoint
 from locomon_edge.shell.runtime import estimate_dict
@@ -148,3 +149,78 @@ def test_restart_restores_checkpoint_and_refuses_other_config(tmp_path, recordin
     r3 = subprocess.run(daemon_cmd("--config", str(other), *base), env=daemon_env(), capture_output=True, timeout=180)
     assert r3.returncode == 0
     assert b"starting fresh: config changed" in r3.stderr, r3.stderr.decode()[-2000:]
+
+
+def _gappy_recording(path, seconds: float = 6.0):
+    """The synthetic recording with gaps a non-default gap policy judges differently from the
+    default one: bogie A misses ticks 2000..2029 (30 ms), bogie B 4000..4007 (8 ms), and five of
+    A's frames arrive on B's bus."""
+    from locomon_edge.canlog import read_frames, write_frames
+
+    synthetic_recording(path, seconds)
+    b = read_frames(path)
+    bogie = b.channel.astype(np.int64)  # bus 0 carries A, bus 1 B
+    tick = np.zeros(len(b), np.int64)
+    for k in (0, 1):
+        tick[bogie == k] = np.arange(int((bogie == k).sum()))
+    drop = ((bogie == 0) & (tick >= 2000) & (tick < 2030)) | ((bogie == 1) & (tick >= 4000) & (tick < 4008))
+    b = b.take(np.flatnonzero(~drop))
+    moved = np.flatnonzero(b.channel == 0)[[1000, 1001, 3000, 3001, 5000]]
+    b.channel = b.channel.copy()
+    b.channel[moved] = 1
+    write_frames(path, b)
+    return path
+
+
+def test_analyze_uses_the_daemons_gap_policy_and_bus_check(tmp_path, collector):
+    """With a non-default gap policy (daemon.max_bridge_ms, align_wait_ms, silent_ms) and frames on
+    the wrong bus, analyze assembles the recording as the live daemon does (the same counters to
+    the tick) and, on the daemon's 10 ms blocks (``grid_ticks``), gives the same estimates. To 1e-9
+    relative, not to the bit: on some machines the daemon process and this one differ in the last
+    bit of a few estimates."""
+    from locomon_edge.analyze import analyze
+    from locomon_edge.ticks import TickAssembler
+
+    def edit(d):
+        d["daemon"]["max_bridge_ms"] = 12
+        d["daemon"]["align_wait_ms"] = 35
+        d["daemon"]["silent_ms"] = 600
+
+    cfg_path = config_copy(tmp_path, edit)
+    rec = _gappy_recording(tmp_path / "gappy.blf")
+    cmd = daemon_cmd("--config", str(cfg_path), "--replay", str(rec), "--speed", "max", "--state-dir",
+                     str(tmp_path / "state"), "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}",
+                     "--zenoh-connect", collector.endpoint)
+    proc = subprocess.run(cmd, env=daemon_env(), capture_output=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr.decode()[-3000:]
+    assert collector.wait_for(lambda c: any("/health" in k for k, _ in c.samples), 10)
+    got = collector.by_key()
+
+    cfg = load_config(cfg_path)
+    report = analyze(rec, cfg, block_ticks=128, progress=False, grid_ticks=10)[0]  # 512-frame reads, as the replay
+    live = got[f"locomon/{cfg.vehicle.id}/health"][-1]["assembler"]
+    offline = json.loads(json.dumps(report["frames"]))
+    assert offline == live
+    assert live["bad_frames"]["wrong_bus"] == 5
+    assert live["bogies"]["A"]["lost_ticks"] > 0 and live["bogies"]["B"]["bridged_ticks"] > 0
+    # the default policy (what analyze used to build) judges these gaps differently
+    default = TickAssembler(FrameCodec.from_dbc(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages), cfg.vehicle,
+                            cfg.can.sample_rate_hz)
+    for batch in iter_frame_batches(rec, 800):
+        default.push(batch)
+    default.flush()
+    assert default.health()["bogies"] != live["bogies"]
+
+    flat = {}
+    for key, bodies in got.items():
+        if "/estimates/" in key:
+            for e in bodies[-1]["estimates"]:  # the final publication, after the end of the log
+                flat[(e["bogie"], e["module"], e["name"])] = e
+    compared = 0
+    for item in _report_estimates(report):
+        mine = flat.get((item["bogie"], item["module"], item["name"]))
+        if mine is None or not mine["identifiable"] or mine["estimate"] is None:
+            continue
+        assert item["estimate"] == pytest.approx(mine["estimate"], rel=1e-9, abs=1e-9 * abs(mine["reference"])), item
+        compared += 1
+    assert compared >= 10
