@@ -11,14 +11,16 @@ within 60 s; the debounce is in seconds, ``verdict.raise_s``) and costs a quarte
 rate it replaced. ``analyze`` drives the same class, so offline and live judge the same samples.
 
 :meth:`estimates` is cached until the next :meth:`step` / reset / restore (a core ``estimates()``
-call costs about 0.7 ms), so the diagnosis, the publication and the snapshot share one. Any object with
-``step / estimates / state_dict / load_state_dict`` can stand in for the core.
+call is the most expensive read of the core state), so the diagnosis, the publication and the snapshot
+share one. Any :class:`Core` can stand in for :class:`~locomon_edge.core.MonitoringCore`; the sensor-fault
+roll-back needs its per-module RLS (``modules``), so a stand-in without them is not rolled back.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from collections import deque
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -27,8 +29,29 @@ from ..diagnosis import Diagnoser, SensorMonitor
 log = logging.getLogger(__name__)
 
 
+class Core(Protocol):
+    """What :class:`Processing` needs of the monitoring core (:class:`~locomon_edge.core.MonitoringCore`
+    or a test's stand-in)."""
+
+    def step(self, block) -> None:
+        """Take one TickBlock of samples into the state."""
+
+    def estimates(self) -> list:
+        """The parameter estimates (:class:`~locomon_edge.records.ParameterEstimate`) of the state."""
+
+    def reset(self, bogie: str | None = None, module: str | None = None) -> None:
+        """Start the estimation of one module (or a bogie's, or all) again (after a repair)."""
+
+    def state_dict(self) -> dict:
+        """A checkpoint of the state (arrays by name)."""
+
+    def load_state_dict(self, flat: dict) -> None:
+        """Restore a :meth:`state_dict`."""
+
+
 class Processing:
-    def __init__(self, config, core=None, diagnose: bool = True, diagnosis_interval_ticks: int | None = None):
+    def __init__(self, config, core: Core | None = None, diagnose: bool = True,
+                 diagnosis_interval_ticks: int | None = None):
         self.config = config
         if core is None:
             from ..core import MonitoringCore
@@ -54,6 +77,10 @@ class Processing:
         self._col_of = {c.name: j for j, c in enumerate(config.vehicle.channels_all)}
         self._masked: list[int] = []  # columns masked in the last block (confirmed sensor faults)
         self._mask_for: dict = {}  # the faults those columns were computed from
+        # sensor-fault roll-back: each module's RLS state at the last window ends, the faults known
+        n_keep = int(self.sensors.limits.raise_windows) + 1 if self.sensors is not None else 1
+        self._snapshots: deque = deque(maxlen=n_keep)
+        self._known_faults: set[str] = set()
 
     def step(self, block) -> None:
         self._version += 1
@@ -74,11 +101,6 @@ class Processing:
         needs = getattr(self.core, "_needs", None)
         if not modules or needs is None:
             return
-        if not hasattr(self, "_snapshots"):
-            from collections import deque
-
-            self._snapshots = deque(maxlen=int(self.sensors.limits.raise_windows) + 1)
-            self._known_faults: set[str] = set()
         faults = self.report.faults if self.report is not None else None
         if not faults and not self._known_faults:  # the usual case: no fault before or now
             new = ()
@@ -139,7 +161,7 @@ class Processing:
         ests = self.estimates()
         events = self.diagnoser.update(ests, self.sample_index, utc=utc, sensor_report=self.report)
         for ev in events:
-            req = getattr(ev, "reset_request", None)
+            req = ev.reset_request
             if req:
                 for module in req.get("modules", ()) or (None,):
                     self._reset_core(req.get("bogie"), module)
@@ -183,13 +205,13 @@ class Processing:
         if self.diagnoser is None:
             return None
         a = self.diagnoser.book.alarms.get(alarm_id)
-        if a is None or getattr(a, "state", None) == "closed":
+        if a is None or a.state == "closed":
             return None
         try:
             ev = self.diagnoser.close(alarm_id, action, note, self.sample_index, utc)
         except (KeyError, ValueError):
             return None
-        req = getattr(ev, "reset_request", None)
+        req = ev.reset_request
         if req:
             for module in req.get("modules", ()) or (None,):
                 self._reset_core(req.get("bogie"), module)

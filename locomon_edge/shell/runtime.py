@@ -25,9 +25,11 @@ from ..pipeline.processing import Processing
 from ..pipeline.raw_ring import RawRing
 from ..ticks import TickBlock
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
+from .handlers import ZenohHandlers
 from .memory import drop_clean_library_pages
 from .outbox import Outbox
 from .sdnotify import Notifier
+from .sources import FrameSource
 
 log = logging.getLogger("locomon_edge.daemon")
 ALARM_PERSIST_TIMEOUT_S = 0.5  # longest an alarm event waits for the outbox's commit before it is published
@@ -105,8 +107,8 @@ class Daemon:
         self.rate = float(cfg.can.sample_rate_hz)
         self.stop_event = asyncio.Event()  # set by SIGTERM/SIGINT, or when processing keeps failing
         self.notifier = Notifier.from_env()
-        self.sources = []
-        self.replay = None
+        self.sources: list[FrameSource] = []  # built in run(): the buses, or the recording replayed
+        self.source_kind = "replay" if opts.replay else "socketcan"
         self.link = None
         self.outbox = None
         self.fatal: str | None = None
@@ -439,7 +441,7 @@ class Daemon:
             "uptime_s": round(now - self.t_start, 3),
             "utc": time.time(),
             "clock_synchronised": self._clock_sync,
-            "source": "replay" if self.opts.replay else "socketcan",
+            "source": self.source_kind,
             "frame_rate_hz": round(self._frames_since / dt, 1),
             "cpu_pct": round(100.0 * (cpu_s - self._health_cpu) / dt, 2),
             "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
@@ -451,7 +453,7 @@ class Daemon:
             "loop_lag_ms": round(self._loop_lag * 1e3, 3),
             "assembler": self.assembler.health(),
             "implausible_frames": implausible_frames(self.processing.core),
-            "buses": [s.health() for s in self.sources],
+            "buses": [],
             "sample_index": self.processing.sample_index,
             "processing_errors": self.processing_errors,
             "sensors": self.processing.sensor_states(),
@@ -459,9 +461,8 @@ class Daemon:
             "zenoh": {"puts": self.link.puts, "put_errors": self.link.put_errors} if self.link else None,
             "checkpoint": {"last_utc": self.last_checkpoint_utc, **self.restore_info},
         }
-        if self.replay is not None:
-            body["replay"] = {"frames": self.replay.frames, "lag_s": round(self.replay.lag_s, 3),
-                              "done": self.replay.done}
+        for s in self.sources:
+            s.add_health(body)
         self._frames_since = 0
         self._health_t = now
         self._health_cpu = cpu_s
@@ -508,82 +509,26 @@ class Daemon:
             except Exception:  # noqa: BLE001
                 log.exception("checkpoint failed")
 
-    # -- Zenoh queries and commands ---------------------------------------------------------
-    def _on_outbox_query(self, query) -> None:
-        asyncio.get_running_loop().run_in_executor(None, self._answer_outbox, query)
-
-    def _answer_outbox(self, query) -> None:
-        try:
-            params = query.parameters
-            frm = int(params.get("from") or 0)
-            limit = int(params.get("limit") or self.shell.outbox.page_size)
-            kinds = tuple(k for k in (params.get("kind") or "").split(",") if k) or None
-            page = self.outbox.read_page(frm, limit, kinds)
-            query.reply(self.link.key("outbox"),
-                        json.dumps(self.envelope("outbox_page", **page), separators=(",", ":")).encode())
-        except Exception as e:  # noqa: BLE001 - a bad query gets an error reply, never a crash
-            try:
-                query.reply_err(f"bad outbox query: {e}".encode())
-            except Exception:  # noqa: BLE001
-                pass
-        finally:
-            query.drop()
-
-    def _on_raw_query(self, query) -> None:
-        asyncio.get_running_loop().run_in_executor(None, self._answer_raw, query)
-
-    def _answer_raw(self, query) -> None:
-        try:
-            seq = int(str(query.key_expr).rsplit("/", 1)[-1])
-            got = self.outbox.read_raw_window(seq)
-            if got is None:
-                query.reply_err(f"no raw window for alarm {seq}".encode())
-            else:
-                meta, data = got
-                query.reply(self.link.key(f"raw/{seq}"), data, attachment=json.dumps(meta).encode())
-        except Exception as e:  # noqa: BLE001
-            try:
-                query.reply_err(f"bad raw query: {e}".encode())
-            except Exception:  # noqa: BLE001
-                pass
-        finally:
-            query.drop()
-
-    def _on_outbox_ack(self, sample) -> None:
-        try:
-            upto = int(json.loads(sample.payload.to_bytes())["upto"])
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning("ignoring bad outbox ack: %s", e)
-            return
-        self.outbox.ack(upto)
-
-    def _on_alarm_ack(self, sample) -> None:
-        try:
-            alarm_id = str(json.loads(sample.payload.to_bytes())["alarm_id"])
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning("ignoring bad alarm acknowledgement: %s", e)
-            return
-        ev = self.processing.acknowledge(alarm_id, utc=time.time())
-        if ev is not None:
-            self._publish_event(ev)
-            self._publish_active()
-
-    def _on_alarm_close(self, sample) -> None:
-        try:
-            body = json.loads(sample.payload.to_bytes())
-            alarm_id, action = str(body["alarm_id"]), str(body["action"])
-            note = str(body.get("note", ""))
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning("ignoring bad alarm close: %s", e)
-            return
-        ev = self.processing.close(alarm_id, action, note, utc=time.time())
-        if ev is not None:
-            self._publish_event(ev)
-            self._publish_active()
+    def publish_alarm_event(self, ev) -> None:
+        """An alarm event from outside the diagnosis (the cab's acknowledgement, the depot's close):
+        published as the diagnosis's are, with the active alarms after it."""
+        self._publish_event(ev)
+        self._publish_active()
 
     # -- run ----------------------------------------------------------------------------------------
-    async def run(self) -> int:
+    def _make_sources(self) -> list[FrameSource]:
+        """The frame sources: the recording to replay, or one SocketCAN bus a bogie."""
         from .sources import ReplaySource, SocketCanSource
+
+        if self.opts.replay:
+            return [ReplaySource(self.opts.replay, self.on_frames, build.bus_to_bogie(self.vehicle), self.opts.speed,
+                                 with_arrival=True)]
+        d = self.shell.daemon
+        return [SocketCanSource(self.opts.buses.get(b.name, b.bus), i, self.on_frames, d.max_frames_per_read,
+                                d.bus_timeout_ms / 1000, with_arrival=True)
+                for i, b in enumerate(self.vehicle.bogies)]
+
+    async def run(self) -> int:
         from .zenoh_link import ZenohLink, zenoh_config
 
         loop = asyncio.get_running_loop()
@@ -611,28 +556,16 @@ class Daemon:
         try:
             conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
             self.link = ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop)
-            self.link.declare_queryable("outbox", self._on_outbox_query)
-            self.link.declare_queryable("raw/*", self._on_raw_query)
-            self.link.declare_subscriber("outbox/ack", self._on_outbox_ack)
-            self.link.declare_subscriber("alarms/ack", self._on_alarm_ack)
-            self.link.declare_subscriber("alarms/close", self._on_alarm_close)
+            ZenohHandlers(self).declare(self.link)
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self.stop_event.set)
             self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
-            if self.opts.replay:
-                self.replay = ReplaySource(self.opts.replay, self.on_frames, build.bus_to_bogie(self.vehicle),
-                                           self.opts.speed,
-                                           with_arrival=True)
-            else:
-                for i, b in enumerate(self.vehicle.bogies):
-                    iface = self.opts.buses.get(b.name, b.bus)
-                    src = SocketCanSource(iface, i, self.on_frames, d.max_frames_per_read, d.bus_timeout_ms / 1000,
-                                          with_arrival=True)
-                    src.open(loop)
-                    self.sources.append(src)
-            self.notifier.ready(f"running ({'replay' if self.replay else 'socketcan'})")
+            self.sources = self._make_sources()
+            for src in self.sources:
+                src.open(loop)
+            self.notifier.ready(f"running ({self.source_kind})")
             log.info("ready in %.2f s (vehicle %s, %s)", time.monotonic() - self.t_start, self.vid,
-                     f"replay {self.opts.replay}" if self.replay else ", ".join(s.iface for s in self.sources))
+                     ", ".join(s.describe() for s in self.sources))
             tasks = [
                 asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
                 asyncio.create_task(self._every(d.publish_interval_ms / 1000, self.publish_estimates), name="estimates"),
@@ -642,15 +575,13 @@ class Daemon:
                 asyncio.create_task(self._lag_monitor(), name="lag"),
             ]
             stop_wait = asyncio.create_task(self.stop_event.wait())
-            waits = [stop_wait]
-            if self.replay is not None:
-                replay_task = asyncio.create_task(self.replay.run(), name="replay")
-                waits.append(replay_task)
-            done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+            runs = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
+            tasks += runs
+            done, _ = await asyncio.wait([stop_wait, *runs], return_when=asyncio.FIRST_COMPLETED)
             for t in done:
                 if t is not stop_wait and t.exception() is not None:
                     raise t.exception()
-            if self.replay is not None and self.replay.done:
+            if self.sources and all(s.done for s in self.sources):  # the end of the recording
                 self.pipeline.flush()
             return 1 if self.fatal else 0
         finally:

@@ -28,6 +28,7 @@ import math
 import socket
 import time
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -48,6 +49,36 @@ CAN_ERR_CNT = 0x00000200
 CAN_ERR_CRTL_WARNING = 0x04 | 0x08
 CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20
 CAN_ERR_CRTL_ACTIVE = 0x40
+
+
+class FrameSource(Protocol):
+    """What the daemon needs of a frame source (a SocketCAN bus, a recording): it hands its
+    frames to the handler it was built with, on the loop thread, and the daemon never asks which
+    kind it is beyond building it."""
+
+    kind: str  # the health topic's "source": "socketcan" or "replay"
+
+    @property
+    def done(self) -> bool:
+        """True once the source has no more frames (the end of a recording; a bus never is)."""
+
+    def open(self, loop: asyncio.AbstractEventLoop) -> bool:
+        """Start delivering frames on ``loop``; False if it could not (it retries from :meth:`check`)."""
+
+    async def run(self) -> None:
+        """Returns when the source is done (a bus: never; it is cancelled at shutdown)."""
+
+    def check(self) -> None:
+        """Called from the health loop: notice a stalled source and recover it."""
+
+    def add_health(self, body: dict) -> None:
+        """Add this source's part to a health payload (``buses`` list, ``replay``)."""
+
+    def describe(self) -> str:
+        """One line for the log: the interface or the recording."""
+
+    def close(self) -> None:
+        """Stop delivering frames."""
 
 
 def parse_raw_frames(buf: np.ndarray, sizes: np.ndarray, t: float, bus: int) -> FrameBatch:
@@ -72,6 +103,9 @@ def parse_raw_frames(buf: np.ndarray, sizes: np.ndarray, t: float, bus: int) -> 
 
 class SocketCanSource:
     """One bogie's bus. ``handler(batch, expected_bogie)`` is called on the loop thread."""
+
+    kind = "socketcan"
+    done = False  # a bus has no end
 
     def __init__(self, iface: str, bogie_index: int, handler, max_per_read: int = 512, timeout_s: float = 2.0,
                  coalesce_s: float = 0.005, with_arrival: bool = False):
@@ -298,6 +332,16 @@ class SocketCanSource:
             self._reopen_interval = min(self._reopen_interval * 2.0, 10.0)
             self._next_reopen = now + self._reopen_interval
 
+    async def run(self) -> None:
+        """The frames come through the loop reader (:meth:`open`): wait until cancelled."""
+        await asyncio.get_running_loop().create_future()
+
+    def describe(self) -> str:
+        return self.iface
+
+    def add_health(self, body: dict) -> None:
+        body.setdefault("buses", []).append(self.health())
+
     def health(self) -> dict:
         return {
             "interface": self.iface,
@@ -326,6 +370,8 @@ class ReplaySource:
     batches) and the file is read ``read_frames`` at a time, the bogie index looked up once per
     read batch. A late slice is handed over at once, with the loop's other work in between."""
 
+    kind = "replay"
+
     def __init__(self, path: str | Path, handler, bus_to_bogie: dict[int, int], speed: float | None = 1.0,
                  slice_s: float = 0.01, read_frames: int = 1024, with_arrival: bool = False):
         self.path = Path(path)
@@ -340,6 +386,22 @@ class ReplaySource:
         self.slices = 0
         self.done = False
         self.lag_s = 0.0
+
+    def open(self, loop: asyncio.AbstractEventLoop) -> bool:
+        """Nothing to open: :meth:`run` reads the file."""
+        return True
+
+    def check(self) -> None:
+        """A recording cannot stall: nothing to check."""
+
+    def close(self) -> None:
+        """Nothing held open between slices: :meth:`run` closes the file when it ends or is cancelled."""
+
+    def describe(self) -> str:
+        return f"replay {self.path}"
+
+    def add_health(self, body: dict) -> None:
+        body["replay"] = {"frames": self.frames, "lag_s": round(self.lag_s, 3), "done": self.done}
 
     def _expected(self, channel: np.ndarray) -> np.ndarray:
         out = np.full(channel.shape, -1, np.int64)
