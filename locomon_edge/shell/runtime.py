@@ -17,18 +17,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
-from .. import __version__
-from .. import protocol
-from ..frames.batch import bus_number
+from .. import __version__, protocol
+from ..pipeline import build
+from ..pipeline.driver import FramePipeline
+from ..pipeline.processing import Processing
+from ..pipeline.raw_ring import RawRing
 from ..protocol import estimate_dict, implausible_frames
-from ..ticks import BlockGrid, TickAssembler, TickBlock, split_at_diagnosis_instants
+from ..ticks import TickBlock
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
+from .handlers import ZenohHandlers
 from .memory import drop_clean_library_pages
 from .outbox import Outbox
-from .processing import Processing
 from .sdnotify import Notifier
+from .sources import FrameSource
 
 log = logging.getLogger("locomon_edge.daemon")
 ALARM_PERSIST_TIMEOUT_S = 0.5  # longest an alarm event waits for the outbox's commit before it is published
@@ -60,111 +62,6 @@ def clock_synchronised() -> bool | None:
     return None if state < 0 else state != 5  # TIME_ERROR = 5: clock not synchronised
 
 
-@njit(cache=True)
-def _count(v, scale):
-    """The frame's int16 count of value ``v``: clip(rint(v / scale), -32767, 32767); -32768 when
-    ``v`` is not finite (not available)."""
-    c = v / scale
-    if not np.isfinite(c):
-        return np.int16(-32768)
-    c = np.rint(c)
-    if c > 32767.0:
-        c = 32767.0
-    elif c < -32767.0:
-        c = -32767.0
-    return np.int16(c)
-
-
-@njit(cache=True)
-def _ring_add(counts, index, scale, sample_index, block_values):
-    """counts[i % n] = the int16 counts of block_values[i], index[i % n] = i, for the block's last
-    n samples (n = the ring's length)."""
-    n = counts.shape[0]
-    k = sample_index.shape[0]
-    for r in range(max(0, k - n), k):
-        i = sample_index[r]
-        s = i % n
-        index[s] = i
-        for j in range(counts.shape[1]):
-            counts[s, j] = _count(block_values[r, j], scale[j])
-
-
-@njit(cache=True)
-def _ring_window(counts, index, first, last):
-    """(indices, int16 counts) of the samples first..last held in the ring."""
-    n = counts.shape[0]
-    nc = counts.shape[1]
-    k = 0
-    for i in range(first, last + 1):
-        if index[i % n] == i:
-            k += 1
-    idx = np.empty(k, np.int64)
-    out = np.empty((k, nc), np.int16)
-    r = 0
-    for i in range(first, last + 1):
-        s = i % n
-        if index[s] != i:
-            continue
-        idx[r] = i
-        out[r] = counts[s]
-        r += 1
-    return idx, out
-
-
-def _counts_numpy(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """The plain-numpy twin of :func:`_count` over an array (rows x channels)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        v = values / scale
-    fin = np.isfinite(v)
-    return np.where(fin, np.clip(np.rint(np.where(fin, v, 0.0)), -32767, 32767), -32768).astype(np.int16)
-
-
-class RawRing:
-    """The last ``ticks`` samples of every channel by sample index, for alarm raw windows.
-
-    Kept as the frames' int16 counts (value = counts x scale, -32768 = not available): half the
-    memory of float32 (3.8 MiB for 35 s of 54 channels) and a window is a plain copy. One kernel
-    call a block on the 1 kHz path (~20 us a numpy call there when the caches went cold between
-    10 ms slices)."""
-
-    def __init__(self, n_channels: int, ticks: int, scale: np.ndarray | None = None):
-        self.counts = np.full((ticks, n_channels), -32768, np.int16)
-        self.index = np.full(ticks, -1, np.int64)
-        self.scale = np.ones(n_channels) if scale is None else np.asarray(scale, np.float64)
-        self.n = ticks
-
-    def add(self, block: TickBlock) -> None:
-        """Keep the block's samples."""
-        if block.values.dtype == np.float64 and block.sample_index.dtype == np.int64:
-            _ring_add(self.counts, self.index, self.scale, block.sample_index, block.values)
-        else:
-            self.add_numpy(block)
-
-    def add_numpy(self, block: TickBlock) -> None:
-        """The plain-numpy twin of :meth:`add`."""
-        idx = block.sample_index[-self.n :]
-        k = len(idx)
-        if k == 0:
-            return
-        slots = idx % self.n
-        self.counts[slots] = _counts_numpy(np.asarray(block.values[-self.n :], np.float64), self.scale)
-        self.index[slots] = idx
-
-    def window(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """(sample_index, int16 counts) of the samples of [first, last] still in the ring (one
-        kernel pass: no event-loop stall at an alarm capture)."""
-        if last < first:
-            return np.zeros(0, np.int64), np.empty((0, self.counts.shape[1]), np.int16)
-        return _ring_window(self.counts, self.index, int(first), int(last))
-
-    def window_numpy(self, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
-        """The plain-numpy twin of :meth:`window`."""
-        want = np.arange(first, last + 1)
-        slots = want % self.n
-        ok = self.index[slots] == want
-        return want[ok], self.counts[slots[ok]]
-
-
 class Daemon:
     def __init__(self, cfg, shell, opts: Options):
         self.cfg = cfg
@@ -173,10 +70,10 @@ class Daemon:
         self.vehicle = cfg.vehicle
         self.vid = cfg.vehicle.id
         self.rate = float(cfg.can.sample_rate_hz)
-        self.stop_event: asyncio.Event | None = None
+        self.stop_event = asyncio.Event()  # set by SIGTERM/SIGINT, or when processing keeps failing
         self.notifier = Notifier.from_env()
-        self.sources = []
-        self.replay = None
+        self.sources: list[FrameSource] = []  # built in run(): the buses, or the recording replayed
+        self.source_kind = "replay" if opts.replay else "socketcan"
         self.link = None
         self.outbox = None
         self.fatal: str | None = None
@@ -191,26 +88,40 @@ class Daemon:
         self._last_active_json = None
         self.first_estimate_published_at = None
         self._first_key: str | None = None
-        # continuing after a restart (see _plan_continuation): the replay of the checkpoint's own
-        # recording drops the ticks up to its sample index; live frames get an index offset
+        # the recording a replay plays (see replay_identity): a checkpoint of it resumes after its sample
         self._replay_id = None
-        self._resume_after: int | None = None
-        self._index_floor: tuple[int, float | None] | None = None
-        self._index_offset = 0
-        self._first_block = True
+        self.pipeline: FramePipeline | None = None  # built by build()
+        self.t_start = time.monotonic()
+        self._clock_sync: bool | None = False
+        self._loop_lag = 0.0
+        self._health_t, self._health_cpu = self.t_start, sum(os.times()[:2])
 
     # -- building -----------------------------------------------------------------------------
-    def _build(self) -> None:
+    def build(self) -> None:
+        """The frame pipeline, the raw-window ring and what they need; no bus, Zenoh session,
+        outbox or event loop (so an in-process test can drive :meth:`on_frames` after it)."""
         cfg, d = self.cfg, self.shell.daemon
-        self.assembler = TickAssembler.from_config(cfg)
-        self.grid = BlockGrid.from_config(cfg)
+        self.pipeline = FramePipeline(self._new_processing(), build.assembler(cfg), build.grid(cfg),
+                                      on_block=self._on_block, on_diagnosis=self._on_diagnosis)
+        self.assembler = self.pipeline.assembler
+        self.grid = self.pipeline.grid
         self.codec = self.assembler.codec
-        factory = self.opts.core_factory
-        core = factory(cfg) if factory is not None else None
-        self.processing = Processing(cfg, core=core)
         self.n_channels = self.assembler.n_channels
         self._scale = np.concatenate([self.codec.layouts[b.name].scale for b in self.vehicle.bogies])
         self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate), self._scale)
+
+    def _new_processing(self) -> Processing:
+        factory = self.opts.core_factory
+        return build.processing(self.cfg, factory(self.cfg) if factory is not None else None)
+
+    @property
+    def processing(self) -> Processing:
+        """The pipeline's core, sensor monitor and diagnosis."""
+        return self.pipeline.processing
+
+    @processing.setter
+    def processing(self, proc: Processing) -> None:
+        self.pipeline.processing = proc
 
     def _warm_up(self) -> float:
         """Compile or load every numba kernel on throwaway objects before READY=1."""
@@ -255,8 +166,7 @@ class Daemon:
                 self.processing.load_state_dict(state)
             except Exception as e:  # noqa: BLE001 - any mismatch means: start fresh, say why
                 why = f"checkpoint does not fit this core ({type(e).__name__}: {e})"
-                factory = self.opts.core_factory
-                self.processing = Processing(self.cfg, core=factory(self.cfg) if factory is not None else None)
+                self.processing = self._new_processing()
         if why is None:
             self.restore_info = {"restored": True, "reason": None, "sample_index": meta.get("sample_index"),
                                  "written_utc": meta.get("written_utc")}
@@ -274,61 +184,14 @@ class Daemon:
         return {"path": str(p), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
 
     def _plan_continuation(self, meta: dict) -> None:
-        """After a restored checkpoint of sample S the stream continues after S.
-
-        Replay of the recording the checkpoint was made from (same path, size, mtime): the ticks up
-        to S are dropped (they are in the restored state) and, when the first kept tick is S + 1,
-        the block is not a reset, so the filters continue from their checkpointed state: a run
-        killed and restarted any number of times ends where an uninterrupted one does. Live (or
-        another recording): the 16-bit counters restart the assembler's index near 0, so the
-        first frame's index is moved by a multiple of 2^16 to the one nearest to S plus the
-        downtime (system clock; at least S + 1): indices never go back after a power cut."""
+        """After a restored checkpoint of sample S the stream continues after S: a replay of the
+        checkpoint's own recording resumes after S, anything else continues the sample index
+        (:meth:`FramePipeline.plan_continuation <locomon_edge.pipeline.driver.FramePipeline.plan_continuation>`)."""
         si = meta.get("sample_index")
         if si is None or int(si) < 0:
             return
-        si = int(si)
-        # the diagnosis instants go on from S (Processing starts counting at its first block)
-        self.processing.sample_index = si
-        self.processing.due()
-        if self._replay_id is not None and meta.get("replay") == self._replay_id:
-            self._resume_after = si
-            log.info("replay resumes after sample %d (the checkpoint's)", si)
-        else:
-            self._index_floor = (si, meta.get("written_utc"))
-
-    def _choose_index_offset(self, head: int) -> None:
-        floor, written = self._index_floor
-        self._index_floor = None
-        gap = 1
-        if written is not None:
-            gap = max(1, int(round((time.time() - float(written)) * self.rate)))
-        want = floor + gap
-        off = int(round((want - head) / 65536.0)) * 65536
-        while head + off <= floor:
-            off += 65536
-        self._index_offset = off
-        log.info("sample index continues after %d: counters offset by %d (%d x 2^16)", floor, off, off // 65536)
-
-    def _continue_index(self, blocks: list) -> list:
-        """Apply the restart continuation (see :meth:`_plan_continuation`) to assembled blocks."""
-        out = []
-        for b in blocks:
-            first_ever, self._first_block = self._first_block, False
-            if self._index_offset:
-                b = TickBlock(b.sample_index + self._index_offset, b.values, b.valid, b.status, b.reset)
-            if self._resume_after is not None:
-                s = self._resume_after
-                keep = b.sample_index > s
-                if not keep.any():
-                    continue
-                k0 = int(np.argmax(keep))
-                reset = b.reset
-                if k0 > 0 or first_ever:  # the block's reset flag is about a start already processed (or ours)
-                    reset = int(b.sample_index[k0]) != s + 1
-                b = TickBlock(b.sample_index[k0:], b.values[k0:], b.valid[k0:], b.status[k0:], bool(reset))
-                self._resume_after = None
-            out.append(b)
-        return out
+        same = self._replay_id is not None and meta.get("replay") == self._replay_id
+        self.pipeline.plan_continuation(int(si), meta.get("written_utc"), same)
 
     def _reconcile_alarms(self, book) -> int:
         """The outbox is the record of what the depot was told. Alarm events in it that are newer
@@ -356,11 +219,12 @@ class Daemon:
                 book.alarms[alarm.id] = alarm
                 book.next_sequence = max(book.next_sequence, seq + 1)
                 applied += 1
-                if ev.get("event") == "raised" and self._resume_after is not None:
+                resume_after = self.pipeline.resume_after
+                if ev.get("event") == "raised" and resume_after is not None:
                     d = self.shell.daemon
                     first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
                     last = first + int(d.raw_window_s * self.rate) - 1
-                    if last > self._resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
+                    if last > resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
                         self._pending_raw.append((int(rec["seq"]), first, last))
             if not page["more"]:
                 break
@@ -391,10 +255,7 @@ class Daemon:
         return protocol.envelope(kind, __version__, self.cfg.config_hash, self.vid, **body)
 
     def utc_of(self, sample_index: int) -> float | None:
-        if self._utc_anchor is None:
-            return None
-        idx0, t0 = self._utc_anchor
-        return t0 + (sample_index - idx0) / self.rate
+        return self.pipeline.utc_of(sample_index)
 
     # -- the 1 kHz path ---------------------------------------------------------------------------
     def on_frames(self, batch, expected_bogie, arrival: tuple[float, float] | None = None) -> None:
@@ -407,33 +268,7 @@ class Daemon:
             arrival = (time.monotonic(), 0.0)
         self._frames_since += len(batch)
         try:
-            asm = self.assembler
-            blocks = asm.push(batch, expected_bogie, arrival)
-            head = asm.pushed_head if len(batch) else asm.head_index
-            if head is not None:
-                if self._index_floor is not None:
-                    self._choose_index_offset(head)
-                head += self._index_offset
-                if self._utc_anchor is None:
-                    self._utc_anchor = (head, float(batch.timestamp.max()))
-            if blocks and (self._resume_after is not None or self._index_offset):
-                blocks = self._continue_index(blocks)
-            blocks = self.grid.push(blocks)
-            if blocks:
-                proc, lat, lat_last = self.processing, self._latencies, self._latencies_last
-                for blk, first, last in self._at_diagnosis_instants(blocks):
-                    if blk.reset:
-                        self._utc_anchor = (head, float(batch.timestamp.max()))
-                    proc.step(blk)
-                    self.raw.add(blk)
-                    now = time.monotonic()
-                    a, a_last = asm.arrival_span(first, last)
-                    if a < now + 1.0:  # inf: no frame in the block (bridged only)
-                        lat.append(now - a)
-                        if a_last < now + 1.0:
-                            lat_last.append(now - a_last)
-                    if proc.due():
-                        self._diagnose()
+            self.pipeline.push(batch, expected_bogie, arrival, time.time())
             if self._pending_raw:
                 self._capture_raw()
             if self.first_estimate_published_at is None and self.link is not None and self.processing.sample_index >= 0:
@@ -447,27 +282,21 @@ class Daemon:
                 self.fatal = "processing keeps failing"
                 self.stop_event.set()
 
-    def _at_diagnosis_instants(self, blocks):
-        """Blocks cut at the diagnosis instants, so that a block merged from several grid cells
-        (a backlog, a max-speed replay) is diagnosed at the same samples as live frames are. A
-        block that cannot hold an instant before its last tick (instant m lies in
-        [m * interval, m * interval + grid - 1]) is passed as it is. Yields (block, first index,
-        last index)."""
-        iv, gr = self.processing.interval, self.grid.ticks
-        out = []
-        for blk in blocks:
-            idx = blk.sample_index
-            first, last = int(idx[0]), int(idx[-1])
-            if iv <= 0 or (last - 1) // iv < -(-(first - gr + 1) // iv):
-                out.append((blk, first, last))
-            else:
-                out.extend((b, int(b.sample_index[0]), int(b.sample_index[-1]))
-                           for b in split_at_diagnosis_instants(blk, iv, gr))
-        return out
+    def _on_block(self, blk, first: int, last: int) -> None:
+        """The pipeline stepped the core on ``blk`` (samples first..last): keep its samples for raw
+        windows and, for blocks of frames that arrived (not the end-of-recording tail), the latency."""
+        self.raw.add(blk)
+        if self.pipeline.flushing:
+            return
+        now = time.monotonic()
+        a, a_last = self.assembler.arrival_span(first, last)
+        if a < now + 1.0:  # inf: no frame in the block (bridged only)
+            self._latencies.append(now - a)
+            if a_last < now + 1.0:
+                self._latencies_last.append(now - a_last)
 
-    def _diagnose(self) -> None:
-        si = self.processing.sample_index
-        events = self.processing.diagnose(utc=self.utc_of(si))
+    def _on_diagnosis(self, events: list) -> None:
+        """The pipeline diagnosed: publish the alarm events (outbox first) and the active alarms."""
         for ev in events:
             self._publish_event(ev)
         if events:
@@ -576,7 +405,7 @@ class Daemon:
             "uptime_s": round(now - self.t_start, 3),
             "utc": time.time(),
             "clock_synchronised": self._clock_sync,
-            "source": "replay" if self.opts.replay else "socketcan",
+            "source": self.source_kind,
             "frame_rate_hz": round(self._frames_since / dt, 1),
             "cpu_pct": round(100.0 * (cpu_s - self._health_cpu) / dt, 2),
             "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
@@ -588,7 +417,7 @@ class Daemon:
             "loop_lag_ms": round(self._loop_lag * 1e3, 3),
             "assembler": self.assembler.health(),
             "implausible_frames": implausible_frames(self.processing.core),
-            "buses": [s.health() for s in self.sources],
+            "buses": [],
             "sample_index": self.processing.sample_index,
             "processing_errors": self.processing_errors,
             "sensors": self.processing.sensor_states(),
@@ -596,9 +425,8 @@ class Daemon:
             "zenoh": {"puts": self.link.puts, "put_errors": self.link.put_errors} if self.link else None,
             "checkpoint": {"last_utc": self.last_checkpoint_utc, **self.restore_info},
         }
-        if self.replay is not None:
-            body["replay"] = {"frames": self.replay.frames, "lag_s": round(self.replay.lag_s, 3),
-                              "done": self.replay.done}
+        for s in self.sources:
+            s.add_health(body)
         self._frames_since = 0
         self._health_t = now
         self._health_cpu = cpu_s
@@ -645,89 +473,30 @@ class Daemon:
             except Exception:  # noqa: BLE001
                 log.exception("checkpoint failed")
 
-    # -- Zenoh queries and commands ---------------------------------------------------------
-    def _on_outbox_query(self, query) -> None:
-        asyncio.get_running_loop().run_in_executor(None, self._answer_outbox, query)
-
-    def _answer_outbox(self, query) -> None:
-        try:
-            params = query.parameters
-            frm = int(params.get("from") or 0)
-            limit = int(params.get("limit") or self.shell.outbox.page_size)
-            kinds = tuple(k for k in (params.get("kind") or "").split(",") if k) or None
-            page = self.outbox.read_page(frm, limit, kinds)
-            query.reply(self.link.key(protocol.OUTBOX),
-                        json.dumps(self.envelope(protocol.PAYLOAD_OUTBOX_PAGE, **page), separators=(",", ":")).encode())
-        except Exception as e:  # noqa: BLE001 - a bad query gets an error reply, never a crash
-            try:
-                query.reply_err(f"bad outbox query: {e}".encode())
-            except Exception:  # noqa: BLE001
-                pass
-        finally:
-            query.drop()
-
-    def _on_raw_query(self, query) -> None:
-        asyncio.get_running_loop().run_in_executor(None, self._answer_raw, query)
-
-    def _answer_raw(self, query) -> None:
-        try:
-            seq = int(str(query.key_expr).rsplit("/", 1)[-1])
-            got = self.outbox.read_raw_window(seq)
-            if got is None:
-                query.reply_err(f"no raw window for alarm {seq}".encode())
-            else:
-                meta, data = got
-                query.reply(self.link.key(protocol.raw_suffix(seq)), data, attachment=json.dumps(meta).encode())
-        except Exception as e:  # noqa: BLE001
-            try:
-                query.reply_err(f"bad raw query: {e}".encode())
-            except Exception:  # noqa: BLE001
-                pass
-        finally:
-            query.drop()
-
-    def _on_outbox_ack(self, sample) -> None:
-        try:
-            upto = int(json.loads(sample.payload.to_bytes())["upto"])
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning("ignoring bad outbox ack: %s", e)
-            return
-        self.outbox.ack(upto)
-
-    def _on_alarm_ack(self, sample) -> None:
-        try:
-            alarm_id = str(json.loads(sample.payload.to_bytes())["alarm_id"])
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning("ignoring bad alarm acknowledgement: %s", e)
-            return
-        ev = self.processing.acknowledge(alarm_id, utc=time.time())
-        if ev is not None:
-            self._publish_event(ev)
-            self._publish_active()
-
-    def _on_alarm_close(self, sample) -> None:
-        try:
-            body = json.loads(sample.payload.to_bytes())
-            alarm_id, action = str(body["alarm_id"]), str(body["action"])
-            note = str(body.get("note", ""))
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning("ignoring bad alarm close: %s", e)
-            return
-        ev = self.processing.close(alarm_id, action, note, utc=time.time())
-        if ev is not None:
-            self._publish_event(ev)
-            self._publish_active()
+    def publish_alarm_event(self, ev) -> None:
+        """An alarm event from outside the diagnosis (the cab's acknowledgement, the depot's close):
+        published as the diagnosis's are, with the active alarms after it."""
+        self._publish_event(ev)
+        self._publish_active()
 
     # -- run ----------------------------------------------------------------------------------------
-    async def run(self) -> int:
+    def _make_sources(self) -> list[FrameSource]:
+        """The frame sources: the recording to replay, or one SocketCAN bus a bogie."""
         from .sources import ReplaySource, SocketCanSource
+
+        if self.opts.replay:
+            return [ReplaySource(self.opts.replay, self.on_frames, build.bus_to_bogie(self.vehicle), self.opts.speed,
+                                 with_arrival=True)]
+        d = self.shell.daemon
+        return [SocketCanSource(self.opts.buses.get(b.name, b.bus), i, self.on_frames, d.max_frames_per_read,
+                                d.bus_timeout_ms / 1000, with_arrival=True)
+                for i, b in enumerate(self.vehicle.bogies)]
+
+    async def run(self) -> int:
         from .zenoh_link import ZenohLink, zenoh_config
 
         loop = asyncio.get_running_loop()
         self.t_start = time.monotonic()
-        self.stop_event = asyncio.Event()
-        self._utc_anchor = None
-        self._loop_lag = 0.0
         self._clock_sync = False if self.opts.replay else clock_synchronised()
         self.notifier.status("compiling")
         if self.opts.replay:
@@ -735,7 +504,7 @@ class Daemon:
                 self._replay_id = self.replay_identity(self.opts.replay)
             except OSError:  # the replay source reports a missing file itself
                 self._replay_id = None
-        self._build()
+        self.build()
         warm = self._warm_up()
         log.info("kernels ready in %.2f s", warm)
         gc.collect()
@@ -751,28 +520,16 @@ class Daemon:
         try:
             conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
             self.link = ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop)
-            self.link.declare_queryable(protocol.OUTBOX, self._on_outbox_query)
-            self.link.declare_queryable(protocol.RAW_ANY, self._on_raw_query)
-            self.link.declare_subscriber(protocol.OUTBOX_ACK, self._on_outbox_ack)
-            self.link.declare_subscriber(protocol.ALARM_ACK, self._on_alarm_ack)
-            self.link.declare_subscriber(protocol.ALARM_CLOSE, self._on_alarm_close)
+            ZenohHandlers(self).declare(self.link)
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self.stop_event.set)
             self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
-            if self.opts.replay:
-                bus_to_bogie = {bus_number(b.bus): i for i, b in enumerate(self.vehicle.bogies)}
-                self.replay = ReplaySource(self.opts.replay, self.on_frames, bus_to_bogie, self.opts.speed,
-                                           with_arrival=True)
-            else:
-                for i, b in enumerate(self.vehicle.bogies):
-                    iface = self.opts.buses.get(b.name, b.bus)
-                    src = SocketCanSource(iface, i, self.on_frames, d.max_frames_per_read, d.bus_timeout_ms / 1000,
-                                          with_arrival=True)
-                    src.open(loop)
-                    self.sources.append(src)
-            self.notifier.ready(f"running ({'replay' if self.replay else 'socketcan'})")
+            self.sources = self._make_sources()
+            for src in self.sources:
+                src.open(loop)
+            self.notifier.ready(f"running ({self.source_kind})")
             log.info("ready in %.2f s (vehicle %s, %s)", time.monotonic() - self.t_start, self.vid,
-                     f"replay {self.opts.replay}" if self.replay else ", ".join(s.iface for s in self.sources))
+                     ", ".join(s.describe() for s in self.sources))
             tasks = [
                 asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
                 asyncio.create_task(self._every(d.publish_interval_ms / 1000, self.publish_estimates), name="estimates"),
@@ -782,24 +539,14 @@ class Daemon:
                 asyncio.create_task(self._lag_monitor(), name="lag"),
             ]
             stop_wait = asyncio.create_task(self.stop_event.wait())
-            waits = [stop_wait]
-            if self.replay is not None:
-                replay_task = asyncio.create_task(self.replay.run(), name="replay")
-                waits.append(replay_task)
-            done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+            runs = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
+            tasks += runs
+            done, _ = await asyncio.wait([stop_wait, *runs], return_when=asyncio.FIRST_COMPLETED)
             for t in done:
                 if t is not stop_wait and t.exception() is not None:
                     raise t.exception()
-            if self.replay is not None and self.replay.done:
-                tail = self.assembler.flush()
-                if self._resume_after is not None or self._index_offset:
-                    tail = self._continue_index(tail)
-                for blk, _, _ in self._at_diagnosis_instants(self.grid.push(tail) + self.grid.flush()):
-                    self.processing.step(blk)
-                    self.raw.add(blk)
-                    if self.processing.due():
-                        self._diagnose()
-                self._diagnose()
+            if self.sources and all(s.done for s in self.sources):  # the end of the recording
+                self.pipeline.flush()
             return 1 if self.fatal else 0
         finally:
             self.notifier.stopping()

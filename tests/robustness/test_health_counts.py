@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from locomon_edge.shell.runtime import implausible_frames
+from locomon_edge.protocol import implausible_frames
 
 from ._daemon import offline_daemon
 

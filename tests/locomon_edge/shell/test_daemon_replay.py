@@ -13,38 +13,31 @@ import pytest
 from locomon_edge.frames import iter_frame_batches
 from locomon_edge.config import load_config
 from locomon_edge.core import MonitoringCore
+from locomon_edge.frames import load_codec
+from locomon_edge.pipeline import build, expected_bogie
 from locomon_edge.shell.checkpoint import read_checkpoint
-from locomon_edge.shell.processing import Processing
-from locomon_edge.shell.runtime import estimate_dict
-from locomon_edge.ticks import BlockGrid, TickAssembler, split_at_diagnosis_instants
+from locomon_edge.protocol import estimate_dict
 
 from .conftest import config_copy, daemon_cmd, daemon_env, free_port, start_daemon, synthetic_recording
 
 pytestmark = pytest.mark.slow
 
 
-def direct_run(config, log, batch_size=512, grid_ticks=10):
-    """The daemon's chain without the daemon: iter_frame_batches -> TickAssembler.from_config -> BlockGrid ->
-    MonitoringCore, fed in the replay source's batches (so the core sees the same blocks)."""
-    asm = TickAssembler.from_config(config)
-    grid = BlockGrid(grid_ticks)
+def direct_run(config, log, batch_size=512):
+    """The daemon's chain without the daemon: iter_frame_batches -> the daemon's FramePipeline (assembler,
+    10 ms grid, cuts at the diagnosis instants) -> MonitoringCore, fed in the replay source's
+    batches (so the core sees the same blocks); no diagnosis."""
     core = MonitoringCore(config)
-    n = 0
-    interval = Processing(config, core=core, diagnose=False).interval  # the daemon's (1 s of samples)
-    assert interval == int(config.can.sample_rate_hz)
-
-    def cut(blocks):  # the daemon also cuts merged blocks at its diagnosis instants
-        for blk in blocks:
-            yield from split_at_diagnosis_instants(blk, interval, grid_ticks)
-
+    proc = build.processing(config, core, diagnose=False)
+    assert proc.interval == int(config.can.sample_rate_hz)  # the daemon's (1 s of samples)
+    ticks = []
+    pipe = build.pipeline(config, proc, on_block=lambda blk, first, last: ticks.append(len(blk)))
+    assert pipe.grid.ticks == 10
+    bus_to_bogie = build.bus_to_bogie(config.vehicle)
     for batch in iter_frame_batches(log, batch_size):
-        for blk in cut(grid.push(asm.push(batch))):
-            core.step(blk)
-            n += len(blk)
-    for blk in cut(grid.push(asm.flush()) + grid.flush()):
-        core.step(blk)
-        n += len(blk)
-    return core, asm, n
+        pipe.push(batch, expected_bogie(batch.channel, bus_to_bogie))
+    pipe.flush(final_diagnosis=False)
+    return core, pipe.assembler, sum(ticks)
 
 
 def _report_estimates(report: dict) -> list[dict]:
@@ -91,8 +84,8 @@ def test_replay_max_speed_equals_direct_core(tmp_path, collector, recording):
     for k, v in direct.items():
         np.testing.assert_array_equal(np.asarray(saved["core"][k]), np.asarray(v), err_msg=k)
 
-    # against `analyze` (its own block sizes): the core is not yet bit-invariant to how the ticks are
-    # cut into blocks, so identifiable estimates agree to rounding, not bit for bit
+    # against `analyze` (its own block sizes): the core does not depend on how the ticks are cut
+    # into blocks, so every estimate is the same to the bit
     from locomon_edge.analyze import analyze
 
     report = analyze(recording, cfg, progress=False)[0]
@@ -103,7 +96,7 @@ def test_replay_max_speed_equals_direct_core(tmp_path, collector, recording):
         mine = flat.get(key)
         if mine is None or not mine["identifiable"] or mine["estimate"] is None:
             continue
-        assert item["estimate"] == pytest.approx(mine["estimate"], rel=1e-6, abs=1e-9 * abs(mine["reference"])), key
+        assert item["estimate"] == mine["estimate"], key
         compared += 1
     assert compared >= 10
 
@@ -156,3 +149,76 @@ def test_restart_restores_checkpoint_and_refuses_other_config(tmp_path, recordin
     r3 = subprocess.run(daemon_cmd("--config", str(other), *base), env=daemon_env(), capture_output=True, timeout=180)
     assert r3.returncode == 0
     assert b"starting fresh: config changed" in r3.stderr, r3.stderr.decode()[-2000:]
+
+
+def _gappy_recording(path, seconds: float = 6.0):
+    """The synthetic recording with gaps a non-default gap policy judges differently from the
+    default one: bogie A misses ticks 2000..2029 (30 ms), bogie B 4000..4007 (8 ms), and five of
+    A's frames arrive on B's bus."""
+    from locomon_edge.frames import read_frames, write_frames
+
+    synthetic_recording(path, seconds)
+    b = read_frames(path)
+    bogie = b.channel.astype(np.int64)  # bus 0 carries A, bus 1 B
+    tick = np.zeros(len(b), np.int64)
+    for k in (0, 1):
+        tick[bogie == k] = np.arange(int((bogie == k).sum()))
+    drop = ((bogie == 0) & (tick >= 2000) & (tick < 2030)) | ((bogie == 1) & (tick >= 4000) & (tick < 4008))
+    b = b.take(np.flatnonzero(~drop))
+    moved = np.flatnonzero(b.channel == 0)[[1000, 1001, 3000, 3001, 5000]]
+    b.channel = b.channel.copy()
+    b.channel[moved] = 1
+    write_frames(path, b)
+    return path
+
+
+def test_analyze_uses_the_daemons_gap_policy_and_bus_check(tmp_path, collector):
+    """With a non-default gap policy (daemon.max_bridge_ms, align_wait_ms, silent_ms) and frames on
+    the wrong bus, analyze assembles the recording as the live daemon does (the same counters to
+    the tick) and gives the same estimates to the bit, in its own 200-tick blocks."""
+    from locomon_edge.analyze import analyze
+    from locomon_edge.ticks import TickAssembler
+
+    def edit(d):
+        d["daemon"]["max_bridge_ms"] = 12
+        d["daemon"]["align_wait_ms"] = 35
+        d["daemon"]["silent_ms"] = 600
+
+    cfg_path = config_copy(tmp_path, edit)
+    rec = _gappy_recording(tmp_path / "gappy.blf")
+    cmd = daemon_cmd("--config", str(cfg_path), "--replay", str(rec), "--speed", "max", "--state-dir",
+                     str(tmp_path / "state"), "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}",
+                     "--zenoh-connect", collector.endpoint)
+    proc = subprocess.run(cmd, env=daemon_env(), capture_output=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr.decode()[-3000:]
+    assert collector.wait_for(lambda c: any("/health" in k for k, _ in c.samples), 10)
+    got = collector.by_key()
+
+    cfg = load_config(cfg_path)
+    report = analyze(rec, cfg, progress=False)[0]
+    live = got[f"locomon/{cfg.vehicle.id}/health"][-1]["assembler"]
+    offline = json.loads(json.dumps(report["frames"]))
+    assert offline == live
+    assert live["bad_frames"]["wrong_bus"] == 5
+    assert live["bogies"]["A"]["lost_ticks"] > 0 and live["bogies"]["B"]["bridged_ticks"] > 0
+    # the default policy (what analyze used to build) judges these gaps differently
+    default = TickAssembler(load_codec(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages), cfg.vehicle,
+                            cfg.can.sample_rate_hz)
+    for batch in iter_frame_batches(rec, 800):
+        default.push(batch)
+    default.flush()
+    assert default.health()["bogies"] != live["bogies"]
+
+    flat = {}
+    for key, bodies in got.items():
+        if "/estimates/" in key:
+            for e in bodies[-1]["estimates"]:  # the final publication, after the end of the log
+                flat[(e["bogie"], e["module"], e["name"])] = e
+    compared = 0
+    for item in _report_estimates(report):
+        mine = flat.get((item["bogie"], item["module"], item["name"]))
+        if mine is None or not mine["identifiable"] or mine["estimate"] is None:
+            continue
+        assert item["estimate"] == mine["estimate"], item
+        compared += 1
+    assert compared >= 10
