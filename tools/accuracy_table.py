@@ -1,6 +1,6 @@
 """Acceptance table of the estimation core (issue 3), generated, not typed.
 
-    python tools/accuracy_table.py [--work DIR] [--duration-s S] [--reuse] [--no-readme] [--json OUT.json]
+    python tools/accuracy_table.py [--work DIR] [--duration-s S] [--reuse] [--page PAGE.md | --no-page] [--json OUT.json]
                                    [--systematic-draws K]
 
 Simulates (with the default sensor errors on) `fault-free` (track seeds 1 and 2) and
@@ -11,8 +11,9 @@ the run's commissioning record (``commissioning.yaml``, which the simulator writ
 gains and positions its installation's tilt/flip test and survey would give; config key
 ``commissioning.file``), and the ground-truth drive (tools/truth_drive.py) on each run, plus the
 effect of a 2 % error in the configured frame mass and yaw inertia, and the per-motor nose-link
-modules (shipped on) against the vertical module's single Kmz/Cmz. Writes a JSON file and the markdown tables into README.md between the
-``<!-- accuracy-table:begin -->`` and ``<!-- accuracy-table:end -->`` markers.
+modules (shipped on) against the vertical module's single Kmz/Cmz. Writes a JSON file (docs/results/accuracy.json) and the markdown tables into
+docs/results/accuracy.md between the ``<!-- accuracy-table:begin -->`` and
+``<!-- accuracy-table:end -->`` markers.
 
 Bounds (issue 3 "Acceptance"): |error_pct| <= 3 for the strong-signal parameters (Kpx, end-axle
 Kpy, Csy, Kmz, Cmz, Ksz mean), <= 5 for Kpz, Cpz and the yaw damper Csx, <= 10 for the weak-signal
@@ -33,6 +34,8 @@ ROOT = Path(__file__).resolve().parent.parent
 for p in (ROOT, ROOT / "tools"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
+
+from _results import RESULTS_DIR, replace_between  # noqa: E402
 
 BEGIN = "<!-- accuracy-table:begin -->"
 END = "<!-- accuracy-table:end -->"
@@ -350,7 +353,7 @@ def motor_link_lines(results: dict, summary: dict) -> list[str]:
     lines = ["#### Per-motor nose-link modules (on by default; recommended layout with the record)",
              "",
              "error_pct of single Kmz/Cmz from the 22-parameter `vertical` module and from the per-motor "
-             "`motor_link_N` modules (README \"Estimation core\"; *motor*: with the bearing-compliance terms, "
+             "`motor_link_N` modules (docs/estimation.md; *motor*: with the bearing-compliance terms, "
              "*motor rigid*: `bearing_compliance: false`, bearings taken as rigid); *motor truth* = the motor "
              "modules ground-truth-driven.",
              ""]
@@ -394,16 +397,12 @@ def motor_link_lines(results: dict, summary: dict) -> list[str]:
     return lines
 
 
-def write_readme(table: str, readme: Path) -> None:
-    text = readme.read_text(encoding="utf-8")
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{readme}: markers {BEGIN} / {END} not found")
-    a = text.index(BEGIN) + len(BEGIN)
-    b = text.index(END)
-    readme.write_text(text[:a] + "\n" + table + "\n" + text[b:], encoding="utf-8")
+def write_page(table: str, page: Path) -> None:
+    """The tables between the accuracy-table markers of the results page."""
+    replace_between(page, BEGIN, END, table)
 
 
-def main(work: Path, duration_s: float | None, reuse: bool, readme: bool, json_out: Path, draws: int = 0) -> int:
+def main(work: Path, duration_s: float | None, reuse: bool, page: Path | None, json_out: Path, draws: int = 0) -> int:
     t0 = time.perf_counter()
     results = run(work, duration_s, reuse, draws)
     table, summary = summarise(results)
@@ -411,8 +410,8 @@ def main(work: Path, duration_s: float | None, reuse: bool, readme: bool, json_o
     summary["total_s"] = time.perf_counter() - t0
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(summary, indent=1))
-    if readme:
-        write_readme(table, ROOT / "README.md")
+    if page:
+        write_page(table, page)
     print(table)
     print(f"-> {json_out} ({summary['total_s']:.0f} s)")
     return 0
@@ -423,9 +422,10 @@ if __name__ == "__main__":
     ap.add_argument("--work", type=Path, default=Path("/tmp/locomon_accuracy"))
     ap.add_argument("--duration-s", type=float, default=None, help="shorten the runs (default: the scenarios' 3000 m)")
     ap.add_argument("--reuse", action="store_true", help="reuse simulated runs found in --work")
-    ap.add_argument("--no-readme", action="store_true")
-    ap.add_argument("--json", type=Path, default=ROOT / "docs" / "accuracy.json")
+    ap.add_argument("--page", type=Path, default=RESULTS_DIR / "accuracy.md", help="results page to write the tables into")
+    ap.add_argument("--no-page", "--no-readme", dest="no_page", action="store_true", help="write only the JSON")
+    ap.add_argument("--json", type=Path, default=RESULTS_DIR / "accuracy.json")
     ap.add_argument("--systematic-draws", type=int, default=6, metavar="K",
                     help="commissioning records redrawn within their tolerance per run for the systematic std (0: off)")
     a = ap.parse_args()
-    sys.exit(main(a.work, a.duration_s, a.reuse, not a.no_readme, a.json, a.systematic_draws))
+    sys.exit(main(a.work, a.duration_s, a.reuse, None if a.no_page else a.page, a.json, a.systematic_draws))

@@ -1,6 +1,6 @@
 """Benchmarks of issue 7: RLS against padasip and numpy, the core, analyze, the live daemon, the simulator.
 
-    python tools/bench.py [--quick] [--json OUT] [--check BASELINE.json] [--vcan] [--readme README.md]
+    python tools/bench.py [--quick] [--json OUT] [--check BASELINE.json] [--vcan] [--page [docs/results/performance.md]]
 
 Every figure is measured here, on this machine, in one run; speeds are ratios against a baseline
 run in the same process wherever one exists, with the product's call pattern (blocks of ticks).
@@ -69,6 +69,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 import bench_rls  # noqa: E402  (pins BLAS/numba threads to 1 in this process)
+from _results import RESULTS_DIR, replace_between  # noqa: E402
 import numpy as np  # noqa: E402
 
 PY = sys.executable
@@ -764,13 +765,9 @@ def check(fig: dict, baseline_path: Path) -> list[str]:
     return bad
 
 
-def write_readme(readme: Path, lines: list[str]) -> None:
-    text = readme.read_text()
-    begin, end = "<!-- bench:begin -->", "<!-- bench:end -->"
-    if begin not in text or end not in text:
-        raise SystemExit(f"{readme}: no {begin} ... {end} markers (in section ## Performance)")
-    a, b = text.index(begin) + len(begin), text.index(end)
-    readme.write_text(text[:a] + "\n" + "\n".join(lines) + "\n" + text[b:])
+def write_page(page: Path, lines: list[str]) -> None:
+    """The table between the bench markers of the results page (docs/results/performance.md)."""
+    replace_between(page, "<!-- bench:begin -->", "<!-- bench:end -->", "\n".join(lines))
 
 
 def run(quick: bool, vcan: bool = False, skip=(), workdir: Path | None = None) -> dict:
@@ -864,11 +861,12 @@ def main(argv=None) -> int:
     ap.add_argument("--json", dest="json_out", type=Path, help="write the figures here")
     ap.add_argument("--check", type=Path, help="exit 1 if a ratio figure is below half of this baseline's")
     ap.add_argument("--vcan", action="store_true", help="also measure vcan_receive_ratio in the emulated guest")
-    ap.add_argument("--readme", type=Path, help="write the table between the bench markers of this README")
+    ap.add_argument("--page", "--readme", dest="page", type=Path, nargs="?", const=RESULTS_DIR / "performance.md",
+                    help="write the table between the bench markers of this page (default docs/results/performance.md)")
     ap.add_argument("--skip", action="append", default=[], choices=["rls", "simulate", "core", "analyze", "daemon"],
                     help="leave a part out (simulate: no recording, so no core, analyze or daemon either)")
     ap.add_argument("--workdir", type=Path, help="keep the recording and run files here (default: a temp dir)")
-    ap.add_argument("--from-json", type=Path, help="no measurement: print (and --readme/--check) a saved run's figures")
+    ap.add_argument("--from-json", type=Path, help="no measurement: print (and --page/--check) a saved run's figures")
     a = ap.parse_args(argv)
     if a.from_json:
         fig = json.loads(a.from_json.read_text())
@@ -878,7 +876,7 @@ def main(argv=None) -> int:
     m = fig["machine"]
     head = (f"machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores ({m.get('simd')}), Python {m['python']}; "
             f"load average {m.get('load_avg_start')} at start, {m.get('load_avg_end')} at end; "
-            f"{'--quick' if a.quick else 'full'} run {fig['started_utc']}")
+            f"{'--quick' if a.quick else 'full'} run {fig['started_utc'][:10]}")
     lines = table(fig)
     print()
     print(head)
@@ -888,8 +886,8 @@ def main(argv=None) -> int:
     more = details(fig)
     if more:
         print("\n".join(more))
-    if a.readme:
-        write_readme(a.readme, [head + ".", "", *lines, "", *(f"- {x}" for x in more)])
+    if a.page:
+        write_page(a.page, [head + ".", "", *lines, "", *(f"- {x}" for x in more)])
     if a.check:
         bad = check(fig, a.check)
         if bad:

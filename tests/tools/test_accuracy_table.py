@@ -88,3 +88,16 @@ def test_motor_link_section_counts_vertical_and_motor_singles_within_3_pct():
     assert m["within_3pct"] == {"vertical": [1, 2], "motor": [2, 1], "motor rigid": [1, 2]}
     assert "| A | Cmz1 | -3.6 | +7.0 | +9.0 | +0.5 |" in table
     assert "Within ±3 %: fault-free: vertical 1/3, motor 2/3, motor rigid 1/3." in table
+
+
+def test_tables_go_between_the_markers_of_the_results_page(tmp_path):
+    import accuracy_table
+
+    default = accuracy_table.RESULTS_DIR / "accuracy.md"
+    text = default.read_text(encoding="utf-8")
+    assert text.count(accuracy_table.BEGIN) == 1 and text.count(accuracy_table.END) == 1
+    page = tmp_path / "accuracy.md"
+    page.write_text(f"# x\n\nprose\n{accuracy_table.BEGIN}\nold\n{accuracy_table.END}\n\n## After\n", encoding="utf-8")
+    accuracy_table.write_page("| new |", page)
+    out = page.read_text(encoding="utf-8")
+    assert "old" not in out and "| new |" in out and out.endswith("## After\n") and "prose" in out

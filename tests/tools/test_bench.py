@@ -73,12 +73,27 @@ def test_table_marks_targets_and_unmeasured():
     assert bench.pi4_estimate("latency_p99_ms", w + 2.0) == f"{bench._fmt(w + 2 * lo)}-{bench._fmt(w + 2 * hi)}"
 
 
-def test_readme_table_goes_between_the_markers_only(tmp_path):
-    readme = tmp_path / "README.md"
-    readme.write_text("# x\n\n## Performance\n\nintro\n<!-- bench:begin -->\nold\n<!-- bench:end -->\n\n## Next\nkeep\n")
-    bench.write_readme(readme, ["| a |", "| b |"])
-    text = readme.read_text()
+def test_results_table_goes_between_the_markers_only(tmp_path):
+    page = tmp_path / "performance.md"
+    page.write_text("# x\n\n## Performance\n\nintro\n<!-- bench:begin -->\nold\n<!-- bench:end -->\n\n## Next\nkeep\n")
+    bench.write_page(page, ["| a |", "| b |"])
+    text = page.read_text()
     assert "old" not in text and "| a |\n| b |" in text and text.endswith("## Next\nkeep\n") and "intro" in text
+
+
+def test_default_results_page_has_the_bench_markers():
+    page = bench.RESULTS_DIR / "performance.md"
+    assert page == ROOT / "docs" / "results" / "performance.md"
+    text = page.read_text()
+    assert text.count("<!-- bench:begin -->") == 1 and text.count("<!-- bench:end -->") == 1
+
+
+def test_a_page_without_markers_is_one_clear_error(tmp_path):
+    page = tmp_path / "performance.md"
+    page.write_text("# no markers\n")
+    with pytest.raises(SystemExit, match="no <!-- bench:begin --> ... <!-- bench:end --> markers"):
+        bench.write_page(page, ["| a |"])
+    assert page.read_text() == "# no markers\n"
 
 
 @pytest.mark.slow

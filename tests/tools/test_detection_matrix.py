@@ -59,14 +59,24 @@ def test_stuck_channel_on_a_recording_gives_a_sensor_alarm_and_no_suspension_ala
     assert states["B.yaw_damping:B.yaw_damper.L,B.yaw_damper.R"] == "ok"
 
 
-def test_readme_table_goes_into_the_fault_detection_section(tmp_path):
-    readme = tmp_path / "README.md"
-    readme.write_text("# x\n\n## Fault detection and isolation\n\ntext\n\n## Next\n\nmore\n")
-    dm.update_readme(readme, f"{dm.BEGIN}\nTABLE 1\n{dm.END}")
-    dm.update_readme(readme, f"{dm.BEGIN}\nTABLE 2\n{dm.END}")
-    text = readme.read_text()
-    assert text.count(dm.BEGIN) == 1 and "TABLE 2" in text and "TABLE 1" not in text
-    assert text.index("TABLE 2") < text.index("## Next") and text.index("text") < text.index("TABLE 2")
+def test_results_table_goes_between_the_markers_of_its_page(tmp_path):
+    page = tmp_path / "detection-matrix.md"
+    page.write_text(f"# x\n\ntext\n\n{dm.BEGIN}\nold\n{dm.END}\n\n## Next\n\nmore\n")
+    dm.write_page(page, "TABLE 1")
+    dm.write_page(page, "TABLE 2")
+    text = page.read_text()
+    assert text.count(dm.BEGIN) == 1 and text.count(dm.END) == 1
+    assert "TABLE 2" in text and "TABLE 1" not in text and "old" not in text
+    assert text.index("text") < text.index("TABLE 2") < text.index("## Next")
+
+
+def test_the_saved_matrix_renders_into_its_results_page():
+    """The committed JSON sits beside its page, and the page's block is what the JSON renders to."""
+    results = dm.RESULTS_DIR
+    saved = json.loads((results / "detection_matrix.json").read_text(encoding="utf-8"))
+    page = (results / "detection-matrix.md").read_text(encoding="utf-8")
+    block = page[page.index(dm.BEGIN) + len(dm.BEGIN):page.index(dm.END)].strip("\n")
+    assert block == dm.markdown(saved)
 
 
 @pytest.mark.slow
