@@ -100,7 +100,7 @@ TARGETS = {  # key: (comparison, bound, unit)
     "simulate_108s_s": ("<=", 20, "s"),
 }
 
-# Raspberry Pi 4 estimate: Cortex-A72 at 1.5-1.8 GHz against this x86 core (see README): scalar
+# Raspberry Pi 4 estimate: Cortex-A72 at 1.5-1.8 GHz against this x86 core (docs/results/performance.md): scalar
 # numba/numpy/Python code 3-5x slower per core; the matmul peak lower still (NEON 2x64-bit FMA vs AVX-512).
 PI4_SLOWDOWN = (3.0, 5.0)
 BLOCK_WAIT_MS = 10.0  # daemon.block_ms: a block's first frame waits this long for the block, on any CPU
@@ -623,7 +623,7 @@ def bench_vcan(work: Path, quick: bool) -> dict:
     if not guest.exists():
         raise RuntimeError("tools/bench_vcan_guest.py not present")
     if not vmlinuz or not vng.exists():
-        raise RuntimeError(f"no guest kernel under {kdir} or no vng in the venv (see README: vcan tests)")
+        raise RuntimeError(f"no guest kernel under {kdir} or no vng in the venv (see docs/deployment.md, vcan guest)")
     rw = work / "vcan-rw"
     rw.mkdir(parents=True, exist_ok=True)
     out_json = rw / "vcan.json"
