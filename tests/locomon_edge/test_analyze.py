@@ -193,3 +193,21 @@ def test_report_carries_the_daemons_alarms_whatever_the_block_size(tmp_path):
     assert all(c.startswith("A.") for c in named), named  # bogie B is healthy
     assert all(e["alarm"]["kind"] == "suspension" for e in reports[0]["alarms"])
     assert [e["alarm"]["first_seen"] for e in reports[0]["alarms"]] == [e["alarm"]["first_seen"] for e in reports[1]["alarms"]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("source", ["recording.blf", "channels.npz"])
+def test_block_ticks_does_not_change_a_single_bit(recording, tmp_path, source):
+    """``--block-ticks 37`` and ``--block-ticks 200`` step the core on other cuts of the same ticks
+    (a channel table in blocks of N, a CAN log on the blocks each 4 N-frame read completes): every
+    estimate and std of the report is the same to the bit."""
+    reports = []
+    for n in (37, 200):
+        rep = tmp_path / f"r{n}.json"
+        assert cli_main(["analyze", str(recording / source), "--report", str(rep), "--block-ticks", str(n),
+                         "--no-progress"]) == 0
+        reports.append(entries(json.loads(rep.read_text())))
+    a, b = reports
+    assert a.keys() == b.keys() and len(a) > 50
+    for k in a:
+        assert (a[k]["estimate"], a[k]["std"]) == (b[k]["estimate"], b[k]["std"]), k
