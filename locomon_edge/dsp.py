@@ -1,9 +1,10 @@
 """Causal signal chain: SOS IIR filters, leaky trapezoid integrators and the motion chain.
 
 All kernels are ``@njit(cache=True)``, work on a block of ticks ``x[n_ticks, n_channels]``,
-update their state arrays in place and write into a preallocated output. Every kernel has
-a plain-Python twin (``*_py``) used by the tests. The classes own the arrays and offer
-``reset``/``state_dict``/``load_state_dict`` for checkpoints.
+update their state arrays in place and write into a preallocated output. The tests check
+each kernel against its interpreted form (``kernel.py_func``), against ``scipy.signal.sosfilt``
+and against the stage-by-stage oracle in ``tests/oracles/dsp.py``. The classes own the arrays
+and offer ``reset``/``state_dict``/``load_state_dict`` for checkpoints.
 
 Motion chain design (issue 3 item 3, "identical filtering of regressors and output")
 ------------------------------------------------------------------------------------
@@ -62,12 +63,9 @@ from .filter_design import butter_bandpass_sos, sos_differentiate, sosfilt_zi
 
 __all__ = [
     "sos_filter_block",
-    "sos_filter_block_py",
     "first_order_block",
-    "first_order_block_py",
     "chain_tick",
     "motion_chain_block",
-    "motion_chain_block_py",
     "SosFilter",
     "Integrator",
     "MotionChain",
@@ -106,21 +104,6 @@ def sos_filter_block(sos, state, x, y):
                 y[t, c] = out
 
 
-def sos_filter_block_py(sos, state, x, y):
-    """Plain-Python twin of :func:`sos_filter_block`."""
-    n_ticks, n_ch = x.shape
-    for t in range(n_ticks):
-        for c in range(n_ch):
-            v = float(x[t, c])
-            for s in range(sos.shape[0]):
-                b0, b1, b2, _, a1, a2 = (float(q) for q in sos[s])
-                out = b0 * v + state[s, c, 0]
-                state[s, c, 0] = b1 * v - a1 * out + state[s, c, 1]
-                state[s, c, 1] = b2 * v - a2 * out
-                v = out
-            y[t, c] = v
-
-
 @njit(cache=True)
 def first_order_block(coef, state, x, y):
     """First-order section y[n] = b0 x[n] + b1 x[n-1] + a y[n-1] over a block, in place.
@@ -138,17 +121,6 @@ def first_order_block(coef, state, x, y):
             yn = b0 * xn + b1 * state[c, 0] + a * state[c, 1]
             state[c, 0] = xn
             state[c, 1] = yn
-            y[t, c] = yn
-
-
-def first_order_block_py(coef, state, x, y):
-    """Plain-Python twin of :func:`first_order_block`."""
-    b0, b1, a = (float(q) for q in coef)
-    for t in range(x.shape[0]):
-        for c in range(x.shape[1]):
-            xn = float(x[t, c])
-            yn = b0 * xn + b1 * state[c, 0] + a * state[c, 1]
-            state[c, 0], state[c, 1] = xn, yn
             y[t, c] = yn
 
 
@@ -274,20 +246,6 @@ def motion_chain_block(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2)
         chain_tick(n_ch, u, sos, zs, integ, hp, fo, o0, o1, o2, t)
     states_from_local(zs, sos_state)
     fo_from_local(fo, fo_state)
-
-
-def motion_chain_block_py(sos, sos_state, integ, hp, fo_state, x, out0, out1, out2):
-    """Plain-Python twin of :func:`motion_chain_block` built from the single-stage twins."""
-    n_ticks, n_ch = x.shape
-    u = np.empty((n_ticks, n_ch))
-    sos_filter_block_py(sos, sos_state, x, u)
-    v1 = np.empty_like(u)
-    first_order_block_py(integ, fo_state[0], u, v1)
-    first_order_block_py(integ, fo_state[1], v1, out0)
-    first_order_block_py(hp, fo_state[2], v1, out1)
-    w = np.empty_like(u)
-    first_order_block_py(hp, fo_state[3], u, w)
-    first_order_block_py(hp, fo_state[4], w, out2)
 
 
 # --------------------------------------------------------------------------------------

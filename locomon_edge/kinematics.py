@@ -155,16 +155,6 @@ def csr_apply(x, cols, indptr, indices, data, out, sign, accumulate):
                 out[t, r] = sign * acc
 
 
-def csr_apply_py(x, cols, indptr, indices, data, out, sign, accumulate):
-    """Plain-Python twin of :func:`csr_apply`."""
-    for t in range(x.shape[0]):
-        for r in range(indptr.shape[0] - 1):
-            acc = 0.0
-            for j in range(int(indptr[r]), int(indptr[r + 1])):
-                acc += float(data[j]) * float(x[t, int(cols[int(indices[j])])])
-            out[t, r] = out[t, r] + sign * acc if accumulate else sign * acc
-
-
 class Csr:
     """A dense (n_rows, n_in) matrix in CSR form for :func:`csr_apply`; ``cols`` maps its input
     index to a column of the block it is applied to."""

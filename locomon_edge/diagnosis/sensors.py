@@ -41,67 +41,16 @@ N_ACC = 8
 
 
 @njit(cache=True)
-def accumulate_block(values, valid, range_m_s2, at_range_fraction, acc):
-    """Accumulate window statistics in place.
-
-    values (n, c) float64, valid (n, c) bool (False: the frame was lost, sample ignored),
-    range_m_s2 (c,), acc (N_ACC, c): count, nan, sum, sum of squares, at range, current run,
-    longest run, last value. A NaN breaks an identical-value run."""
-    n, c = values.shape
-    for i in range(n):
-        for j in range(c):
-            if not valid[i, j]:
-                continue
-            x = values[i, j]
-            if x != x:
-                acc[_NAN, j] += 1.0
-                acc[_RUN, j] = 0.0
-                acc[_LAST, j] = np.nan
-                continue
-            acc[_COUNT, j] += 1.0
-            acc[_S1, j] += x
-            acc[_S2, j] += x * x
-            if abs(x) >= at_range_fraction * range_m_s2[j]:
-                acc[_RANGE, j] += 1.0
-            if x == acc[_LAST, j]:
-                acc[_RUN, j] += 1.0
-            else:
-                acc[_RUN, j] = 1.0
-            acc[_LAST, j] = x
-            if acc[_RUN, j] > acc[_MAXRUN, j]:
-                acc[_MAXRUN, j] = acc[_RUN, j]
-
-
-def accumulate_block_py(values, valid, range_m_s2, at_range_fraction, acc):
-    """Plain-Python twin of :func:`accumulate_block` (for tests)."""
-    n, c = values.shape
-    for i in range(n):
-        for j in range(c):
-            if not valid[i, j]:
-                continue
-            x = float(values[i, j])
-            if math.isnan(x):
-                acc[_NAN, j] += 1.0
-                acc[_RUN, j] = 0.0
-                acc[_LAST, j] = math.nan
-                continue
-            acc[_COUNT, j] += 1.0
-            acc[_S1, j] += x
-            acc[_S2, j] += x * x
-            if abs(x) >= at_range_fraction * range_m_s2[j]:
-                acc[_RANGE, j] += 1.0
-            acc[_RUN, j] = acc[_RUN, j] + 1.0 if x == acc[_LAST, j] else 1.0
-            acc[_LAST, j] = x
-            acc[_MAXRUN, j] = max(acc[_MAXRUN, j], acc[_RUN, j])
-
-
-@njit(cache=True)
 def accumulate_ticks(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_valid, max_ticks):
-    """The per-block step of :class:`SensorMonitor`: :func:`accumulate_block` over ticks
-    ``start`` .. ``start + min(n - start, max_ticks)`` with the frame validity of each channel's
-    bogie (``valid`` (n, n_bogies) bool, ``bogie_col`` (c,) int64), counting the valid ticks per
-    bogie into ``bogie_valid``. ``at_range_m_s2`` (c,) = at_range_fraction x range. Returns the
-    number of ticks taken (a window end stops it)."""
+    """The per-block step of :class:`SensorMonitor`: accumulate window statistics in place over
+    ticks ``start`` .. ``start + min(n - start, max_ticks)``, counting the valid ticks per bogie
+    into ``bogie_valid``.
+
+    values (n, c) float64; valid (n, n_bogies) bool, the frame validity of each bogie (False: the
+    frame was lost, its channels' samples ignored); bogie_col (c,) int64, each channel's bogie;
+    at_range_m_s2 (c,) = at_range_fraction x range; acc (N_ACC, c): count, nan, sum, sum of
+    squares, at range, current run, longest run, last value. A NaN breaks an identical-value run.
+    Returns the number of ticks taken (a window end stops it)."""
     n, c = values.shape
     stop = max(start, min(n, start + max_ticks))  # max_ticks <= 0 (a restored window past its end): none
     nb = valid.shape[1]
@@ -130,18 +79,6 @@ def accumulate_ticks(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_
             acc[_LAST, j] = x
             if acc[_RUN, j] > acc[_MAXRUN, j]:
                 acc[_MAXRUN, j] = acc[_RUN, j]
-    return stop - start
-
-
-def accumulate_ticks_py(values, valid, start, bogie_col, at_range_m_s2, acc, bogie_valid, max_ticks):
-    """Plain-Python twin of :func:`accumulate_ticks` (for tests)."""
-    n = values.shape[0]
-    stop = max(start, min(n, start + max_ticks))
-    for i in range(start, stop):
-        bogie_valid += np.asarray(valid[i], dtype=np.int64)
-    cols = np.asarray(valid, dtype=bool)[start:stop][:, bogie_col]
-    # accumulate_block's rule with the range threshold already scaled (fraction 1.0)
-    accumulate_block_py(values[start:stop], cols, at_range_m_s2, 1.0, acc)
     return stop - start
 
 
@@ -201,54 +138,6 @@ def judge_window(acc, fitted, peers, n_peers, baseline_std, has_baseline, missin
             if have_ref and std[j] < dead_std_m_s2 and ref > 10 * dead_std_m_s2:
                 cond = 4
             elif have_ref and ref > 0 and std[j] > noisy_ratio * ref:
-                cond = 5
-        if cond:
-            bad_windows[j] = bad_windows[j] + 1 if cond == candidate[j] else 1
-            candidate[j] = cond
-            good_windows[j] = 0
-            if bad_windows[j] >= raise_windows:
-                confirm[j] = cond
-        else:
-            bad_windows[j] = 0
-            candidate[j] = 0
-            good_windows[j] += 1
-            clear[j] = good_windows[j] >= clear_windows
-
-
-def judge_window_py(acc, fitted, peers, n_peers, baseline_std, has_baseline, missing_fraction, stuck_ticks,
-                    saturated_fraction, dead_std_m_s2, noisy_ratio, raise_windows, clear_windows,
-                    last_std, bad_windows, good_windows, candidate, confirm, clear):
-    """Plain-Python twin of :func:`judge_window` (the numpy form it replaced; for tests)."""
-    a = acc
-    count, nan = a[_COUNT], a[_NAN]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = a[_S1] / count
-        std = np.sqrt(np.maximum(a[_S2] / count - mean * mean, 0.0))
-    last_std[:] = np.where(count > 1, std, np.nan)
-    confirm[:] = 0
-    clear[:] = False
-    for j in range(len(count)):
-        if not fitted[j]:
-            continue
-        total = count[j] + nan[j]
-        if total == 0:
-            continue
-        if nan[j] / total > missing_fraction:
-            cond = 1
-        elif a[_MAXRUN, j] >= stuck_ticks:
-            cond = 2
-        elif count[j] and a[_RANGE, j] / count[j] > saturated_fraction:
-            cond = 3
-        else:
-            cond = 0
-            peer_std = last_std[peers[j, : n_peers[j]]]
-            peer_std = peer_std[np.isfinite(peer_std)]
-            ref = float(baseline_std[j]) if has_baseline[j] else None
-            if ref is None and len(peer_std) >= 2:
-                ref = float(np.median(peer_std))
-            if ref is not None and std[j] < dead_std_m_s2 and ref > 10 * dead_std_m_s2:
-                cond = 4
-            elif ref is not None and ref > 0 and std[j] > noisy_ratio * ref:
                 cond = 5
         if cond:
             bad_windows[j] = bad_windows[j] + 1 if cond == candidate[j] else 1

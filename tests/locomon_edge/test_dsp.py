@@ -1,4 +1,5 @@
-"""Filter design against scipy, streaming filters against sosfilt, kernels against twins,
+"""Filter design against scipy, streaming filters against sosfilt, kernels against their
+interpreted forms and the stage-by-stage oracle,
 and the motion chain's common-filter identity."""
 
 import numpy as np
@@ -7,6 +8,7 @@ import scipy.signal as ss
 
 from locomon_edge import dsp
 from locomon_edge import filter_design as fd
+from tests.oracles import dsp as oracle
 
 FS = 1000.0
 
@@ -91,14 +93,14 @@ def test_sos_filter_reset_to_steady_matches_sosfilt_zi(data):
     assert np.allclose(f.process(data), ref, rtol=0, atol=1e-12)
 
 
-def test_sos_kernel_equals_python_twin(data):
+def test_sos_kernel_equals_its_interpreted_form(data):
     sos = fd.butter_bandpass_sos(2, 0.5, 20.0, FS)
     x = data[:400]
     s1 = np.random.default_rng(2).standard_normal((sos.shape[0], 3, 2))
     s2 = s1.copy()
     y1, y2 = np.empty_like(x), np.empty_like(x)
     dsp.sos_filter_block(sos, s1, x, y1)
-    dsp.sos_filter_block_py(sos, s2, x, y2)
+    dsp.sos_filter_block.py_func(sos, s2, x, y2)
     assert np.allclose(y1, y2, rtol=1e-13, atol=1e-13) and np.allclose(s1, s2, rtol=1e-13, atol=1e-13)
 
 
@@ -140,7 +142,7 @@ def test_integrator_trapezoid_and_leak():
     assert abs(yc[-1] - dt / (1 - a)) < 1e-6 * dt / (1 - a)  # converges to dt(1+1)/2/(1-a)
     tw = np.zeros((1, 2))
     out = np.empty_like(x)
-    dsp.first_order_block_py(leaky.coef, tw, x, out)
+    dsp.first_order_block.py_func(leaky.coef, tw, x, out)
     assert np.allclose(out[:, 0], yl, atol=1e-14)
 
 
@@ -179,7 +181,7 @@ def test_motion_chain_recovers_sine_kinematics():
     assert abs(np.max(np.abs(s2[tail])) / np.max(np.abs(a_true)) - hmag) < 1e-3
 
 
-def test_motion_chain_kernel_equals_twin_and_blocks():
+def test_motion_chain_kernel_equals_stage_by_stage_oracle_and_blocks():
     rng = np.random.default_rng(4)
     acc = rng.standard_normal((600, 3))
     ch = dsp.MotionChain(3, FS, derivative=True)
@@ -190,7 +192,7 @@ def test_motion_chain_kernel_equals_twin_and_blocks():
         assert np.array_equal(np.vstack([p[k] for p in parts]), ref[k])
     ss_, fo = np.zeros_like(ch.sos_state), np.zeros_like(ch.fo_state)
     outs = [np.empty_like(acc) for _ in range(3)]
-    dsp.motion_chain_block_py(ch.sos, ss_, ch.integ, ch.hp, fo, acc, *outs)
+    oracle.motion_chain_block(ch.sos, ss_, ch.integ, ch.hp, fo, acc, *outs)
     for k in range(3):
         assert np.allclose(outs[k], ref[k], rtol=1e-12, atol=1e-12 * np.max(np.abs(ref[k])))
 

@@ -168,8 +168,8 @@ def test_gravity_feedback_is_zero_for_both_layouts(cfg):
     assert MonitoringCore(cfg).kin.gravity_feedback < 1e-9
 
 
-def test_csr_kernel_equals_its_python_twin_and_the_dense_product():
-    from locomon_edge.kinematics import Csr, csr_apply_py
+def test_csr_kernel_equals_its_interpreted_form_and_the_dense_product():
+    from locomon_edge.kinematics import Csr, csr_apply
 
     rng = np.random.default_rng(4)
     A = rng.normal(size=(7, 5)) * (rng.random((7, 5)) < 0.5)
@@ -179,13 +179,13 @@ def test_csr_kernel_equals_its_python_twin_and_the_dense_product():
     got = c.apply(x)
     assert np.allclose(got, x[:, cols] @ A.T, rtol=1e-12, atol=1e-12)
     twin = np.zeros_like(got)
-    csr_apply_py(x, c.cols, c.indptr, c.indices, c.data, twin, 1.0, False)
+    csr_apply.py_func(x, c.cols, c.indptr, c.indices, c.data, twin, 1.0, False)
     assert np.array_equal(twin, got) or np.allclose(twin, got, rtol=1e-15, atol=1e-15)
     acc = got.copy()
     c.apply(x, acc, -2.0, True)
     assert np.allclose(acc, -got, atol=1e-12)
     twin_acc = got.copy()
-    csr_apply_py(x, c.cols, c.indptr, c.indices, c.data, twin_acc, -2.0, True)
+    csr_apply.py_func(x, c.cols, c.indptr, c.indices, c.data, twin_acc, -2.0, True)
     assert np.allclose(twin_acc, acc, rtol=1e-15, atol=1e-15)
 
 

@@ -1,4 +1,4 @@
-"""Frame plausibility: the kernel against its numpy twin, the kinematic residual check (redundant
+"""Frame plausibility: the kernel against the numpy oracle, the kinematic residual check (redundant
 carbody channels), counts by reason, checkpoints and the config section."""
 
 import numpy as np
@@ -8,9 +8,9 @@ from locomon_edge.config import load_config
 from locomon_edge.errors import ConfigError
 from locomon_edge.kinematics import DofIndex, gravity_row, point_row
 from locomon_edge.core import MonitoringCore
-from locomon_edge.plausibility import (REASONS, FramePlausibility, PlausibilitySettings, plausibility_block_py,
-                                       residual_rows)
+from locomon_edge.plausibility import REASONS, FramePlausibility, PlausibilitySettings, residual_rows
 from locomon_edge.ticks import TickBlock
+from tests.oracles import plausibility as oracle
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,7 @@ def test_the_carbody_is_the_redundant_body_of_the_recommended_layout(cfg, kin):
     assert np.abs(vals @ np.nan_to_num(R).T).max() < 1e-9
 
 
-def test_kernel_matches_its_numpy_twin(cfg, kin):
+def test_kernel_matches_the_numpy_oracle(cfg, kin):
     v = cfg.vehicle
     guard = FramePlausibility(v, 1000.0, kinematics=kin)
     twin = FramePlausibility(v, 1000.0, kinematics=kin)
@@ -78,10 +78,10 @@ def test_kernel_matches_its_numpy_twin(cfg, kin):
     nb = len(twin.bogies)
     for s in range(0, 3000, 20):
         ov, oo = np.empty((20, vals.shape[1])), np.empty((20, nb), bool)
-        plausibility_block_py(vals[s:s + 20], valid[s:s + 20], s == 0, twin.last, twin.scale, twin.seen, twin.warmup_ticks,
-                              twin.range, twin._par, twin._fit_ptr, twin._fit_cols, twin._frame_ptr, twin._frame_cols,
-                              twin._r_ptr, twin._r_col, twin._r_dat, twin._r_sd, twin._r_bogie, twin.r_mean,
-                              twin._counts, ov, oo)
+        oracle.plausibility_block(vals[s:s + 20], valid[s:s + 20], s == 0, twin.last, twin.scale, twin.seen,
+                                  twin.warmup_ticks, twin.range, twin._par, twin._fit_ptr, twin._fit_cols,
+                                  twin._frame_ptr, twin._frame_cols, twin._r_ptr, twin._r_col, twin._r_dat, twin._r_sd,
+                                  twin._r_bogie, twin.r_mean, twin._counts, ov, oo)
         twin.seen += 20
         exp_v[s:s + 20], exp_ok[s:s + 20] = ov, oo
     assert np.array_equal(got_ok, exp_ok)

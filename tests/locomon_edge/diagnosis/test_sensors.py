@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 from locomon_edge.diagnosis import Diagnoser, SensorMonitor, self_test
-from locomon_edge.diagnosis.sensors import N_ACC, _LAST, accumulate_block, accumulate_block_py
+from locomon_edge.diagnosis.sensors import N_ACC, _LAST, accumulate_ticks, judge_window
 from locomon_edge.ticks import TickBlock
 from locomon_edge.vehicle import G
+from tests.oracles import sensors as oracle
 
 from ._streams import csx, ksz_combinations
 
@@ -32,7 +33,7 @@ def col(vehicle, name):
     return [c.name for c in vehicle.channels_all].index(name)
 
 
-def test_kernel_equals_its_python_twin():
+def test_kernel_with_one_bogie_per_channel_equals_the_per_channel_oracle():
     rng = np.random.default_rng(0)
     v = np.round(rng.normal(0, 1, (300, 5)), 1)
     v[10:40, 1] = 0.7  # a run
@@ -40,11 +41,13 @@ def test_kernel_equals_its_python_twin():
     v[::7, 3] = 5.0  # at range
     valid = rng.random((300, 5)) > 0.05
     rng_m = np.full(5, 5.0)
+    own_bogie = np.arange(5, dtype=np.int64)
     a, b = np.zeros((N_ACC, 5)), np.zeros((N_ACC, 5))
     a[_LAST] = b[_LAST] = np.nan
+    bogie_valid = np.zeros(5, np.int64)
     for lo, hi in ((0, 100), (100, 101), (101, 300)):  # batches carry the state
-        accumulate_block(v[lo:hi], valid[lo:hi], rng_m, 0.98, a)
-        accumulate_block_py(v[lo:hi], valid[lo:hi], rng_m, 0.98, b)
+        assert accumulate_ticks(v[lo:hi], valid[lo:hi], 0, own_bogie, 0.98 * rng_m, a, bogie_valid, hi - lo) == hi - lo
+        oracle.accumulate_block(v[lo:hi], valid[lo:hi], rng_m, 0.98, b)
     np.testing.assert_allclose(a, b, equal_nan=True)
     assert a[6, 1] >= 25  # the run of 30 (a few ticks invalid)
 
@@ -173,9 +176,7 @@ def test_self_test_left_right_swap_by_roll_correlation(config):
     assert len(others) >= 8 and set(others.values()) == {"ok"}
 
 
-def test_tick_kernel_equals_its_python_twin():
-    from locomon_edge.diagnosis.sensors import accumulate_ticks, accumulate_ticks_py
-
+def test_tick_kernel_equals_the_numpy_oracle():
     rng = np.random.default_rng(10)
     c = 7
     v = np.round(rng.normal(0, 1, (250, c)), 1)
@@ -186,7 +187,7 @@ def test_tick_kernel_equals_its_python_twin():
     bogie_col = np.array([0, 0, 0, 1, 1, 1, 0], dtype=np.int64)
     at_range = 0.98 * np.full(c, 4.0)
     out = []
-    for kernel in (accumulate_ticks, accumulate_ticks_py):
+    for kernel in (accumulate_ticks, oracle.accumulate_ticks):
         acc = np.zeros((N_ACC, c))
         acc[_LAST] = np.nan
         bogie_valid = np.zeros(2, np.int64)
@@ -205,9 +206,7 @@ def test_tick_kernel_equals_its_python_twin():
     assert a[6, 2] >= 30 and a[1, 4] > 0 and a[4, 5] > 0
 
 
-def test_window_judgement_kernel_equals_its_python_twin(config):
-    from locomon_edge.diagnosis.sensors import judge_window, judge_window_py
-
+def test_window_judgement_kernel_equals_the_numpy_oracle(config):
     v = config.vehicle
     lim = config.diagnosis.sensors
     rng = np.random.default_rng(11)
@@ -231,7 +230,7 @@ def test_window_judgement_kernel_equals_its_python_twin(config):
             acc[3] = (sd**2 + mean**2) * count
             acc[4] = np.where(rng.random(c) < 0.05, count * 0.01, 0)
             acc[6] = np.where(rng.random(c) < 0.05, 600, 3)
-            for kernel, (last_std, bad, good, cand, confirm, clear) in zip((judge_window, judge_window_py), states):
+            for kernel, (last_std, bad, good, cand, confirm, clear) in zip((judge_window, oracle.judge_window), states):
                 kernel(acc, mon.fitted, mon._peers, mon._n_peers, mon._baseline, mon._has_baseline,
                        lim.missing_fraction, mon.stuck_ticks, lim.saturated_fraction, lim.dead_std_m_s2,
                        lim.noisy_ratio, lim.raise_windows, lim.clear_windows, last_std, bad, good, cand, confirm,
