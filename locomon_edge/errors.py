@@ -17,9 +17,5 @@ class ConfigError(LocomonError):
         super().__init__(f"{source}: {len(self.problems)} problem(s)\n{lines}")
 
 
-class FrameError(LocomonError):
-    """A CAN frame cannot be decoded (wrong id, length, CRC...)."""
-
-
 class InputError(LocomonError):
     """An input file (recording, channel table, truth file) is unreadable or inconsistent."""

@@ -338,10 +338,6 @@ class FramePlausibility:
         under both; :meth:`health` has each bogie's frames)."""
         return {r: int(self._counts[1 + k].sum()) for k, r in enumerate(REASONS)}
 
-    @property
-    def counts_by_bogie(self) -> dict[str, dict[str, int]]:
-        return {b: {r: int(self._counts[1 + k, i]) for k, r in enumerate(REASONS)} for i, b in enumerate(self.bogies)}
-
     def _buffers(self, n: int):
         if self._bufs[0].shape[0] < n:
             m = max(n, 2 * self._bufs[0].shape[0])

@@ -194,19 +194,20 @@ def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
         if cand_valid[b] != 0 and idx > cand_idx[b] and idx - cand_idx[b] <= confirm:
             n_acc = 2  # the held frame is confirmed by its follower
         elif idx > istate[_HEAD] + ahead:
-            if True:
-                if cand_valid[b] != 0:
-                    cnt[C_COUNTER_JUMP] += 1
-                cand_valid[b] = 1
-                cand_idx[b] = idx
-                cand_t[b] = t[k]
-                cand_status[b] = status[k]
-                cand_fault[b] = fault[k]
-                cand_arr[b] = arr[k]
-                for j in range(ncol[b]):
-                    cand_values[b, j] = vals[k, j]
-                k += 1
-                continue
+            # too far ahead of the head: hold it as this bus's candidate until a follower confirms
+            # it (a held candidate that was never confirmed counts as a counter jump)
+            if cand_valid[b] != 0:
+                cnt[C_COUNTER_JUMP] += 1
+            cand_valid[b] = 1
+            cand_idx[b] = idx
+            cand_t[b] = t[k]
+            cand_status[b] = status[k]
+            cand_fault[b] = fault[k]
+            cand_arr[b] = arr[k]
+            for j in range(ncol[b]):
+                cand_values[b, j] = vals[k, j]
+            k += 1
+            continue
         elif cand_valid[b] != 0:
             cnt[C_COUNTER_JUMP] += 1
             cand_valid[b] = 0
@@ -834,10 +835,6 @@ class BlockGrid:
         out = [_concat(self._pending)] if self._pending else []
         self._pending = []
         return out
-
-    @property
-    def pending_ticks(self) -> int:
-        return sum(len(b) for b in self._pending)
 
 
 def diagnosis_instant(m: int, interval: int, grid: int) -> int:
