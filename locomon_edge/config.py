@@ -1,7 +1,7 @@
 """Load and validate the YAML configuration once, into frozen typed objects.
 
 This is the only module that imports yaml. Each section is parsed by a pure function in the
-module that owns it, reading through :class:`~locomon_edge._validate.Section` so that every
+module that owns it, reading through :class:`~locomon_edge.schema.Section` so that every
 problem (key path, bad value) is collected and all are raised together as one
 :class:`~locomon_edge.errors.ConfigError`.
 """
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ._validate import Problems, Section
+from .schema import Problems, Section
 from .errors import ConfigError
 from .vehicle import Commissioning, Vehicle, apply_commissioning, check_vehicle, parse_commissioning, parse_vehicle
 from .daemon_settings import ShellSettings, parse_daemon_settings

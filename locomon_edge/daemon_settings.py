@@ -1,6 +1,6 @@
 """The ``daemon:``, ``zenoh:`` and ``outbox:`` sections of the config: the on-board shell's settings.
 
-Pure (reads mappings through :class:`~locomon_edge._validate.Section`); config.py calls
+Pure (reads mappings through :class:`~locomon_edge.schema.Section`); config.py calls
 :func:`parse_daemon_settings` so that every problem is reported with the others.
 Relative paths (``zenoh.config_file``) are relative to the config file; ``daemon.state_dir``
 must be absolute or relative to the config file too (``--state-dir`` overrides it).
@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ._validate import Problems, Section
+from .schema import Problems, Section
 
 SHORT_GAP_MS = 3.0  # default of daemon.short_gap_ms
 

@@ -35,7 +35,7 @@ import math
 import re
 from dataclasses import dataclass
 
-from ._validate import Section
+from .schema import Section
 from .vehicle import Element, Vehicle
 
 DOFS = ("x", "y", "z", "roll", "pitch", "yaw")

@@ -70,7 +70,7 @@ class PlausibilitySettings:
 
 
 def parse_plausibility(sec) -> PlausibilitySettings:
-    """Validate the ``plausibility`` section (a :class:`locomon_edge._validate.Section`)."""
+    """Validate the ``plausibility`` section (a :class:`locomon_edge.schema.Section`)."""
     d = PlausibilitySettings()
     jump = sec.float("jump_factor", d.jump_factor, min=1.0)
     frac = sec.float("min_fraction", d.min_fraction, positive=True, max=1.0)

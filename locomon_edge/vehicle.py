@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ._validate import Problems, Section
+from .schema import Problems, Section
 
 Vec3 = tuple[float, float, float]
 

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from locomon_edge.vehicle import parse_vehicle  # noqa: E402
-from locomon_edge._validate import Problems, Section  # noqa: E402
+from locomon_edge.schema import Problems, Section  # noqa: E402
 from locomon_edge.frames import write_dbc  # noqa: E402
 from locomon_edge.config import load_yaml  # noqa: E402
 

@@ -2,7 +2,7 @@
 verdict rules (settling, confidence, hysteresis, debounce), isolation margins, operating-condition
 gating and sensor-health limits.
 
-Pure: reads through :class:`~locomon_edge._validate.Section`; ``config.py`` calls
+Pure: reads through :class:`~locomon_edge.schema.Section`; ``config.py`` calls
 :func:`parse_diagnosis` once. Ratios are ``estimate / reference`` of the value the group reads
 (an axle or pair average reads the average: one of two yaw dampers failed reads 0.5).
 """
@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from .._validate import Problems, Section
+from ..schema import Problems, Section
 
 SEVERITIES = ("critical", "maintenance", "advisory")
 LEVELS = ("fault", "watch")

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from locomon_edge._validate import Problems, Section
+from locomon_edge.schema import Problems, Section
 from locomon_edge.config import load_yaml
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -2,7 +2,7 @@ import copy
 
 import pytest
 
-from locomon_edge._validate import Problems
+from locomon_edge.schema import Problems
 from locomon_edge.config import DEFAULT_CONFIG, parse_config
 from locomon_edge.diagnosis.settings import parse_diagnosis
 from locomon_edge.errors import ConfigError

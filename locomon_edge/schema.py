@@ -5,7 +5,9 @@ A bad value is recorded as ``"<key.path>: <message> (got <value>)"`` and a fallb
 returned, so that parsing continues and *all* problems are reported at once. The caller
 raises :class:`~locomon_edge.errors.ConfigError` at the end if any problem was recorded.
 
-This module is pure: no yaml import; it works on dicts/lists/scalars.
+This module is pure: no yaml import; it works on dicts/lists/scalars. It is public API: the
+simulator's scenario files (``tools/simulator/scenario.py``) and the DBC generator
+(``tools/make_dbc.py``) parse their own inputs with it.
 """
 
 from __future__ import annotations
