@@ -6,12 +6,12 @@ each kernel against its interpreted form (``kernel.py_func``), against ``scipy.s
 and against the stage-by-stage oracle in ``tests/oracles/dsp.py``. The classes own the arrays
 and offer ``reset``/``state_dict``/``load_state_dict`` for checkpoints.
 
-Motion chain design (issue 3 item 3, "identical filtering of regressors and output")
-------------------------------------------------------------------------------------
+Motion chain design: identical filtering of regressors and output
+-----------------------------------------------------------------
 The regression of one module is ``Y = X theta`` with Y = M * a_body and the columns of X
 relative displacements D and velocities V. It is linear, so a common LTI filter H applied
 to Y *and to every column of X* leaves theta unchanged:  H[Y] = H[X] theta. What must not
-happen is that D, V and A see *different* filters. From an acceleration ``a`` we build, with
+happen is that D, V and A see *different* filters. From an acceleration ``a`` the chain builds, with
 
     F(z)   the band-pass (Butterworth SOS; zeros at z = 1 remove DC, bias and quasi-static
            parts; zeros at z = -1 remove flexible / local modes above the band),
@@ -39,8 +39,8 @@ such as gravity or sensor bias) do not reach any slot. The chain is linear, so t
 of two channels' outputs equals the output of their difference (to rounding): relative
 motions may be formed before or after the chain.
 
-Derivative form (paper Fig. 4): differentiate every regressor and the output once. We do
-this "one integration fewer": the band-pass F is replaced by F' = S F, where
+Derivative form (paper Fig. 4): differentiate every regressor and the output once. The chain
+does this "one integration fewer": the band-pass F is replaced by F' = S F, where
 S = 2/dt (1 - z^-1)/(1 + z^-1) is the *exact inverse* of T (bilinear differentiator). S alone
 has a pole at Nyquist, but F's low-pass skirt has a zero at z = -1 that cancels it, so F'
 is an ordinary stable SOS (:func:`locomon_edge.filter_design.sos_differentiate`). The same
@@ -468,8 +468,8 @@ class MotionChain:
 
     def noise_gain(self) -> np.ndarray:
         """G (3, 3): for white acceleration noise of variance s2 per sample on a channel, the
-        covariance of its (slot_i, slot_j) outputs is s2 * G[i, j] (sum of h_i h_j). Used to
-        propagate sensor noise to the regressor noise covariance for bias compensation."""
+        covariance of its (slot_i, slot_j) outputs is s2 * G[i, j] (sum of h_i h_j): how sensor
+        noise reaches the regressor noise covariance that bias compensation subtracts."""
         h = self.impulse_response()
         return h @ h.T
 

@@ -19,8 +19,8 @@ Two cases the paper's modules meet:
 * Ksx and Ksy in the yaw module both multiply the relative yaw angle (4 ds^2 Ksx + 4 ls^2 Ksy):
   one weighted mean only.
 
-For each group of parameters tied by null vectors we offer readable candidates (weighted mean,
-front minus rear, left minus right) and keep those orthogonal to the null space; if they do not
+For each group of parameters tied by null vectors the readable candidates (weighted mean,
+front minus rear, left minus right) orthogonal to the null space are kept; if they do not
 span the group's identifiable subspace, generic orthonormal combinations complete it.
 
 Online, :func:`resolution` compares the RLS covariance with the prior along a combination: a

@@ -16,7 +16,7 @@ Any quantity q = c^T a (an element's relative acceleration along its axis, the f
 acceleration) is observed iff c lies in the row space of H; :class:`Kinematics` reports which
 unobserved DOFs each quantity would need.
 
-Gravity correction (issue 3 item 8a). The horizontal channels carry g*Theta, an *angle*, i.e.
+Gravity correction. The horizontal channels carry g*Theta, an *angle*, i.e.
 the double integral of the angular acceleration. Everything is linear, so with q = M s,
 M = C H^+ and the angular accelerations alpha = Q s (Q = the rows of H^+ for the tilting
 angles, which in both layouts come from vertical channels only: checked, ``gravity_feedback``):
@@ -140,8 +140,8 @@ def csr_apply(x, cols, indptr, indices, data, out, sign, accumulate):
     """out[t, r] (+)= sign * sum_j data[j] * x[t, cols[indices[j]]], j in indptr[r]:indptr[r+1].
 
     The block-times-matrix product of the kinematics as a sparse numba kernel: BLAS would do it
-    faster on an idle machine, but its thread pool stalls on a loaded 2-core box (measured 20 ms
-    for a 1000 x 54 x 74 product) and each row of these matrices has only a few nonzeros."""
+    faster on an idle machine, but its thread pool can stall for milliseconds when the few cores
+    of an on-board computer are busy, and each row of these matrices has only a few nonzeros."""
     n_t = x.shape[0]
     n_r = indptr.shape[0] - 1
     for t in range(n_t):
@@ -178,7 +178,7 @@ class Csr:
 
 def _clean(A: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
     """Zero the pseudo-inverse's rounding dust (|a| < rtol * row max): dust would feed the IIR
-    states values that decay into denormal numbers, which are 100x slower to compute with."""
+    states values that decay into denormal numbers, which are far slower to compute with."""
     A = np.array(A, dtype=float)
     if A.size:
         tol = rtol * np.max(np.abs(A), axis=1, keepdims=True)

@@ -124,7 +124,7 @@ class KnownTerm:
     from another module's estimate (``value: lateral.Csy``) or the reference (``value: reference``):
     Y' = Y - c * X_known, X_known built like a parameter column (modules.py eq. (1)). Example: the
     secondary lateral dampers at x = +-0.5 m put a yaw moment on the frame that the paper's yaw
-    module would otherwise absorb into Csx (+7 % on this vehicle)."""
+    module would otherwise absorb into Csx (a bias of several per cent with the shipped vehicle)."""
 
     name: str
     kind: str

@@ -368,9 +368,10 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
     ``arr0 + arr_per_s * timestamp``), then :func:`_assemble`; the emitted ticks are cut into
     blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. Returns (good frames,
     good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``, the first
-    block's reset flag, the head index (-1: none yet), and fresh copies of the written ticks' index, values, valid, status: the
-    blocks' arrays, made here because each numpy call costs ~20 us on a CPU whose caches went
-    cold during the 10 ms between slices)."""
+    block's reset flag, the head index (-1: none yet), and fresh copies of the written ticks'
+    index, values, valid, status: the blocks' arrays, made here because every separate numpy
+    call afterwards would start on caches gone cold during the 10 ms between the daemon's
+    slices)."""
     n = ts.shape[0]
     nbus = bus_counts.shape[0]
     other = 0

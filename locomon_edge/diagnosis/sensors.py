@@ -200,8 +200,9 @@ class SensorMonitor:
         mods = default_channel_modules(vehicle)
         if channel_modules is not None:
             mods.update({k: tuple(v) for k, v in channel_modules.items()})
-        # robustness fix: a whole concentrator silent for a window is judged too ("<bogie>.concentrator"
-        # missing), with every module that reads one of its channels depending on it
+        # a whole concentrator silent for a window is judged too ("<bogie>.concentrator" missing), with
+        # every module that reads one of its channels depending on it: a lost bus must freeze those
+        # modules even though no single channel reports NaNs (its frames never arrive)
         self.bogie_names = [b.name for b in vehicle.bogies]
         for bi, b in enumerate(self.bogie_names):
             dep = {m for j, c in enumerate(self.channels) if self.bogie_col[j] == bi for m in mods.get(c.name, ())}

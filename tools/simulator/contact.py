@@ -8,7 +8,7 @@ tread (transverse radius infinite) on a rail head of crown radius R_rail:
     eps = 1.0003 + 0.5968 Ry/Rx
     a = (6 k^2 eps N R / (pi E'))^(1/3),  b = a / k
 
-Kalker (1967, nu = 0.25, a/b = 1): C11 = 4.12, C22 = 3.67 (our ellipse has a/b ~ 1.5; the
+Kalker (1967, nu = 0.25, a/b = 1): C11 = 4.12, C22 = 3.67 (the simulated ellipse has a/b ~ 1.5; the
 table changes by under 10 % between a/b = 1 and 1.5, within the spread of real contact conditions).
 
     f11 = G a b C11,  f22 = G a b C22,  G = E / (2 (1 + nu)), both scaled by kalker_factor
