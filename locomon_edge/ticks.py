@@ -7,6 +7,7 @@ lives here too; it is the only place where sample counters become vehicle sample
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -59,8 +60,10 @@ class TickBlock:
 #      limit are skipped (the block breaks, the next one is reset).
 
 
-# istate slots
+# slots of AssemblerState.istate, .fstate and .params (see AssemblerState)
 _HAVE_HEAD, _HEAD, _NEXT, _RESET_PENDING, _VEH_RUN = range(5)
+_T_HEAD, _T_LATEST, _SILENT_S = range(3)
+_P_RING, _P_WAIT, _P_MAX_BRIDGE, _P_AHEAD, _P_CONFIRM = range(5)
 # counters (cnt): vehicle-wide
 C_DUPLICATE, C_OUT_OF_ORDER, C_LATE, C_COUNTER_JUMP, C_SKIPPED_TICKS, C_TICKS_OUT, C_RESETS = range(7)
 N_COUNT = 7
@@ -73,6 +76,83 @@ ARRIVAL_TICKS = 8192  # ticks of frame arrival times kept (TickAssembler.first_a
 N_BUS_COUNTS = 64  # per-bus frame counters for bus numbers -1 .. 62 (others: a Python dict)
 
 
+class AssemblerState(NamedTuple):
+    """The state of a :class:`TickAssembler`, updated in place by its kernels (n_b bogies, n_ch
+    channels of all bogies, R = ``ring_ticks``). The kernels take these fields as positional
+    arguments in this order (``*state``): numba types separate array arguments on its fastest
+    dispatch path, a tuple of arrays on a slower one, and the kernels run once per frame batch."""
+
+    istate: np.ndarray  # (5,) int64: _HAVE_HEAD 1 once a frame was accepted, _HEAD the highest
+    #                     sample index accepted, _NEXT the next tick to emit, _RESET_PENDING 1 if
+    #                     the next emitted tick starts a reset block, _VEH_RUN consecutive ticks
+    #                     without a frame of any bogie
+    fstate: np.ndarray  # (3,) float64: _T_HEAD the head frame's timestamp (s), _T_LATEST the
+    #                     latest frame timestamp (s), _SILENT_S the silent_s setting (s)
+    cnt: np.ndarray  # (N_COUNT,) int64 vehicle-wide counters, slots C_*
+    cntb: np.ndarray  # (N_COUNT_B, n_b) int64 per-bogie counters, slots CB_*
+    params: np.ndarray  # (5,) int64 gap policy: _P_RING ring_ticks, _P_WAIT wait_ticks,
+    #                     _P_MAX_BRIDGE max_bridge_ticks, _P_AHEAD ahead_confirm_ticks,
+    #                     _P_CONFIRM confirm_ticks
+    col0: np.ndarray  # (n_b,) int64 first column of each bogie's channels in a tick row
+    ncol: np.ndarray  # (n_b,) int64 number of channels of each bogie
+    rate_hz: float  # sample rate
+    last_values: np.ndarray  # (n_ch,) float64 last emitted value of each channel (held over a bridge)
+    run_missing: np.ndarray  # (n_b,) int64 consecutive ticks without a good frame of each bogie
+    last_idx: np.ndarray  # (n_b,) int64 highest sample index accepted per bogie
+    last_t: np.ndarray  # (n_b,) float64 latest frame timestamp per bogie (s)
+    cand_valid: np.ndarray  # (n_b,) int64 1 while a frame far ahead of the head waits for a follower
+    cand_idx: np.ndarray  # (n_b,) int64 that frame's sample index
+    cand_t: np.ndarray  # (n_b,) float64 its timestamp (s)
+    cand_status: np.ndarray  # (n_b,) uint8 its status byte
+    cand_fault: np.ndarray  # (n_b,) bool its concentrator-fault flag
+    cand_values: np.ndarray  # (n_b, max channels of a bogie) float64 its values
+    cand_arr: np.ndarray  # (n_b,) float64 its arrival time
+    ring_values: np.ndarray  # (R, n_ch) float64 reorder ring of ticks, slot = sample index % R
+    ring_present: np.ndarray  # (R, n_b) uint8 0 no frame, 1 good frame, 2 concentrator-faulted frame
+    ring_status: np.ndarray  # (R, n_b) uint8 status byte of each slot's frame
+    ring_emitted_idx: np.ndarray  # (R,) int64 sample index last emitted from each slot (-1: none)
+    ring_emitted_valid: np.ndarray  # (R, n_b) bool whether that tick had bogie b's frame
+    ring_arrival: np.ndarray  # (R,) float64 earliest arrival of each slot's frames (inf: none)
+    arrival_by_index: np.ndarray  # (ARRIVAL_TICKS,) float64 earliest arrival of each emitted tick
+    #                               by sample index modulo ARRIVAL_TICKS (a divisor of 2^16: a
+    #                               restart's counter offset keeps the slot)
+
+
+class TickOutputs(NamedTuple):
+    """Output buffers of the assembler kernels (cap ticks), passed as ``*out`` after the state."""
+
+    idx: np.ndarray  # (cap,) int64 sample index of each emitted tick
+    values: np.ndarray  # (cap, n_ch) float64
+    valid: np.ndarray  # (cap, n_b) bool
+    status: np.ndarray  # (cap, n_b) uint8
+    reset: np.ndarray  # (cap,) bool the tick starts a reset block
+
+
+class FrameTables(NamedTuple):
+    """What the push kernel's framing/CRC/decode pass needs, and the frame counters it keeps."""
+
+    frame_ids: np.ndarray  # (n_b,) int64 CAN id of each bogie's frame
+    data_ids: np.ndarray  # (n_b,) int64 data id appended to the CRC
+    scale: np.ndarray  # (n_b, max channels of a bogie) float64 value = raw * scale
+    crc_table: np.ndarray  # (256,) int64 CRC-16/CCITT-FALSE table
+    bus_counts: np.ndarray  # (N_BUS_COUNTS,) int64 frames by bus number + 1 (-1 .. 62)
+    bad_counts: np.ndarray  # (len(BAD_REASONS) + 1,) int64 dropped frames by reason (slot 0 unused)
+
+
+class FrameScratch(NamedTuple):
+    """Per-frame scratch of the push kernel (capacity n frames); the good frames are compacted."""
+
+    expected: np.ndarray  # (n,) int64 expected bogie of each frame's bus (-1: unknown)
+    bogie: np.ndarray  # (n,) int64
+    reason: np.ndarray  # (n,) int64 drop reason (0: good)
+    counter: np.ndarray  # (n,) int64 16-bit sample counter
+    status: np.ndarray  # (n,) uint8
+    values: np.ndarray  # (n, max channels of a bogie) float64
+    t: np.ndarray  # (n,) float64 timestamp (s)
+    arrival: np.ndarray  # (n,) float64 arrival time
+    fault: np.ndarray  # (n,) bool concentrator fault
+
+
 @njit(cache=True)
 def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
               ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
@@ -80,8 +160,8 @@ def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
               out_idx, out_values, out_valid, out_status, out_reset, n_out):
     """Emit tick istate[_NEXT] into the outputs (or skip it). Returns the new n_out. The tick's
     earliest frame arrival goes to ``arrival_by_index[i % len]`` (inf: no frame)."""
-    R = params[0]
-    max_bridge = params[2]
+    R = params[_P_RING]
+    max_bridge = params[_P_MAX_BRIDGE]
     nb = ring_present.shape[1]
     i = istate[_NEXT]
     slot = i % R
@@ -159,12 +239,13 @@ def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
               out_idx, out_values, out_valid, out_status, out_reset):
     """Sequential core of :class:`TickAssembler` (see the comment above). Consumes frames while
     the outputs have room; returns (frames consumed, ticks written). ``arr`` is each frame's
-    arrival time (the latency clock); a tick keeps the earliest of its frames'."""
-    R = params[0]
-    wait = params[1]
-    max_bridge = params[2]
-    ahead = params[3]
-    confirm = params[4]
+    arrival time (the latency clock); a tick keeps the earliest of its frames'. After the frames:
+    the fields of :class:`AssemblerState`, then of :class:`TickOutputs`."""
+    R = params[_P_RING]
+    wait = params[_P_WAIT]
+    max_bridge = params[_P_MAX_BRIDGE]
+    ahead = params[_P_AHEAD]
+    confirm = params[_P_CONFIRM]
     cap = out_idx.shape[0]
     n = bogie.shape[0]
     n_out = 0
@@ -178,13 +259,13 @@ def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
             istate[_HAVE_HEAD] = 1
             istate[_HEAD] = c
             istate[_NEXT] = c
-            fstate[0] = t[k]
-            fstate[1] = t[k]
+            fstate[_T_HEAD] = t[k]
+            fstate[_T_LATEST] = t[k]
             for bb in range(last_t.shape[0]):
                 last_t[bb] = t[k]  # every bus gets silent_s to show up
             idx = c
         else:
-            e = istate[_HEAD] + np.int64(np.round((t[k] - fstate[0]) * rate_hz))
+            e = istate[_HEAD] + np.int64(np.round((t[k] - fstate[_T_HEAD]) * rate_hz))
             d = (c - e) % 65536
             if d >= 32768:
                 d -= 65536
@@ -233,9 +314,9 @@ def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
                 continue
             if fi > istate[_HEAD]:
                 istate[_HEAD] = fi
-                fstate[0] = ft
-            if ft > fstate[1]:
-                fstate[1] = ft
+                fstate[_T_HEAD] = ft
+            if ft > fstate[_T_LATEST]:
+                fstate[_T_LATEST] = ft
             if ft > last_t[b]:
                 last_t[b] = ft
             while istate[_NEXT] <= istate[_HEAD] - (R - 2 * wait - 2):  # ring capacity
@@ -277,7 +358,8 @@ def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
             slot = i % R
             ready = True
             for bb in range(nb):
-                if ring_present[slot, bb] == 0 and last_idx[bb] < i + wait and fstate[1] - last_t[bb] <= fstate[2]:
+                if (ring_present[slot, bb] == 0 and last_idx[bb] < i + wait
+                        and fstate[_T_LATEST] - last_t[bb] <= fstate[_SILENT_S]):
                     ready = False
             if not ready:
                 break
@@ -366,7 +448,9 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
     framing/CRC/decode pass (:func:`_classify_decode`, bad frames counted in ``bad_counts`` by
     reason and dropped), the good frames compacted into the scratch arrays ``s_*`` (arrival
     ``arr0 + arr_per_s * timestamp``), then :func:`_assemble`; the emitted ticks are cut into
-    blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. Returns (good frames,
+    blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. After the batch's columns
+    and arrival clock come the fields of :class:`FrameTables`, :class:`FrameScratch` (``s_*``),
+    :class:`AssemblerState` and :class:`TickOutputs`, in order, then ``cuts``. Returns (good frames,
     good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``, the first
     block's reset flag, the head index (-1: none yet), and fresh copies of the written ticks'
     index, values, valid, status: the blocks' arrays, made here because every separate numpy
@@ -473,6 +557,18 @@ def _python_twin_push():
     return types.FunctionType(_push_frames.py_func.__code__, env, "_push_frames_py")
 
 
+def _parameters(kernel) -> tuple[str, ...]:
+    code = kernel.py_func.__code__
+    return code.co_varnames[: code.co_argcount]
+
+
+# the kernels' parameters follow the field order of the state tuples (see AssemblerState)
+_N_STATE, _N_OUT = len(AssemblerState._fields), len(TickOutputs._fields)
+assert _parameters(_assemble)[8:8 + _N_STATE] == AssemblerState._fields
+assert _parameters(_push_frames)[-1 - _N_OUT - _N_STATE:-1 - _N_OUT] == AssemblerState._fields
+assert len(_parameters(_push_frames)) == 11 + len(FrameTables._fields) + len(FrameScratch._fields) + _N_STATE + _N_OUT + 1
+
+
 BAD_REASONS = ("error_frame", "remote_frame", "unknown_id", "length", "wrong_bus", "crc")
 
 
@@ -525,44 +621,49 @@ class TickAssembler:
         for bi, b in enumerate(self.bogies):
             self._scale[bi, : self.ncol[bi]] = codec.layouts[b].scale
         self._crc_table = _CRC_TABLE.astype(np.int64)
+        self._tables = FrameTables(self._fids, self._dids, self._scale, self._crc_table,
+                                   bus_counts=np.zeros(N_BUS_COUNTS, np.int64),
+                                   bad_counts=np.zeros(len(BAD_REASONS) + 1, np.int64))
         R = s.ring_ticks
-        self.params = np.array([R, s.wait_ticks, s.max_bridge_ticks, s.ahead_confirm_ticks, s.confirm_ticks], np.int64)
-        self.istate = np.zeros(5, np.int64)
-        self.istate[_RESET_PENDING] = 1  # the first block starts the stream: filters start from scratch
-        self.fstate = np.zeros(3, np.float64)  # t_head, latest arrival time, silent_s
-        self.fstate[2] = s.silent_s
-        self.cnt = np.zeros(N_COUNT, np.int64)
-        self.cntb = np.zeros((N_COUNT_B, nb), np.int64)
-        self.last_values = np.full(self.n_channels, np.nan)
-        self.run_missing = np.zeros(nb, np.int64)
-        self.last_idx = np.full(nb, np.iinfo(np.int64).min, np.int64)
-        self.last_t = np.full(nb, -np.inf)
-        self.cand_valid = np.zeros(nb, np.int64)
-        self.cand_idx = np.zeros(nb, np.int64)
-        self.cand_t = np.zeros(nb, np.float64)
-        self.cand_status = np.zeros(nb, np.uint8)
-        self.cand_fault = np.zeros(nb, np.bool_)
-        self.cand_values = np.zeros((nb, self.max_nch), np.float64)
-        self.ring_values = np.zeros((R, self.n_channels), np.float64)
-        self.ring_present = np.zeros((R, nb), np.uint8)
-        self.ring_status = np.zeros((R, nb), np.uint8)
-        self.ring_emitted_idx = np.full(R, -1, np.int64)
-        self.ring_emitted_valid = np.zeros((R, nb), np.bool_)
-        self.cand_arr = np.zeros(nb, np.float64)
-        self.ring_arrival = np.full(R, np.inf)
-        # the earliest frame arrival (the caller's clock, see push) of each emitted tick, by sample
-        # index modulo ARRIVAL_TICKS (a divisor of 2^16: a restart's counter offset keeps the slot)
-        self.arrival_by_index = np.full(ARRIVAL_TICKS, np.inf)
-        self.bad_counts = np.zeros(len(BAD_REASONS) + 1, np.int64)
-        self.bus_counts = np.zeros(N_BUS_COUNTS, np.int64)  # frames by bus number + 1 (-1 .. 62)
+        istate = np.zeros(5, np.int64)
+        istate[_RESET_PENDING] = 1  # the first block starts the stream: filters start from scratch
+        fstate = np.zeros(3, np.float64)
+        fstate[_SILENT_S] = s.silent_s
+        self.state = AssemblerState(
+            istate=istate,
+            fstate=fstate,
+            cnt=np.zeros(N_COUNT, np.int64),
+            cntb=np.zeros((N_COUNT_B, nb), np.int64),
+            params=np.array([R, s.wait_ticks, s.max_bridge_ticks, s.ahead_confirm_ticks, s.confirm_ticks], np.int64),
+            col0=self.col0,
+            ncol=self.ncol,
+            rate_hz=self.rate_hz,
+            last_values=np.full(self.n_channels, np.nan),
+            run_missing=np.zeros(nb, np.int64),
+            last_idx=np.full(nb, np.iinfo(np.int64).min, np.int64),
+            last_t=np.full(nb, -np.inf),
+            cand_valid=np.zeros(nb, np.int64),
+            cand_idx=np.zeros(nb, np.int64),
+            cand_t=np.zeros(nb, np.float64),
+            cand_status=np.zeros(nb, np.uint8),
+            cand_fault=np.zeros(nb, np.bool_),
+            cand_values=np.zeros((nb, self.max_nch), np.float64),
+            cand_arr=np.zeros(nb, np.float64),
+            ring_values=np.zeros((R, self.n_channels), np.float64),
+            ring_present=np.zeros((R, nb), np.uint8),
+            ring_status=np.zeros((R, nb), np.uint8),
+            ring_emitted_idx=np.full(R, -1, np.int64),
+            ring_emitted_valid=np.zeros((R, nb), np.bool_),
+            ring_arrival=np.full(R, np.inf),
+            arrival_by_index=np.full(ARRIVAL_TICKS, np.inf),
+        )
         self._other_buses: dict[int, int] = {}
         self.frames_total = 0
         self._push_kernel = _push_frames if use_jit else _python_twin_push()
         self._arrival_span = _arrival_span if use_jit else _arrival_span.py_func
         self._no_exp = np.zeros(0, np.int64)
-        self._grow_scratch(1024)
         cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
-        self._out = (
+        self._out = TickOutputs(
             np.empty(cap, np.int64),
             np.empty((cap, self.n_channels), np.float64),
             np.empty((cap, nb), np.bool_),
@@ -570,36 +671,34 @@ class TickAssembler:
             np.empty(cap, np.bool_),
         )
         self._cuts = np.zeros(cap + 1, np.int64)
-        self._push_state = None  # the kernel's state arguments, built at the first push
+        self._grow_scratch(1024)
         self.pushed_head: int | None = None  # head_index after the last push (from the kernel)
-
-    def _state_args(self) -> tuple:
-        sc = self._scratch
-        return (self._fids, self._dids, self._scale, self._crc_table, self.bus_counts, self.bad_counts,
-                sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8],
-                self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
-                self.last_values, self.run_missing, self.last_idx, self.last_t,
-                self.cand_valid, self.cand_idx, self.cand_t, self.cand_status, self.cand_fault, self.cand_values,
-                self.cand_arr, self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx,
-                self.ring_emitted_valid, self.ring_arrival, self.arrival_by_index, *self._out, self._cuts)
 
     def _grow_scratch(self, n: int) -> None:
         """Per-frame scratch of the push kernel, for batches of up to ``n`` frames."""
         self._scap = int(n)
-        self._push_state = None
-        self._scratch = (np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.zeros(n, np.int64),
-                         np.zeros(n, np.uint8), np.empty((n, self.max_nch), np.float64), np.empty(n, np.float64),
-                         np.empty(n, np.float64), np.empty(n, np.bool_))
+        self._scratch = FrameScratch(np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
+                                     np.zeros(n, np.int64), np.zeros(n, np.uint8),
+                                     np.empty((n, self.max_nch), np.float64), np.empty(n, np.float64),
+                                     np.empty(n, np.float64), np.empty(n, np.bool_))
+        # the push kernel's arguments after the batch (see _push_frames), flattened once
+        self._push_args = (*self._tables, *self._scratch, *self.state, *self._out, self._cuts)
+
+    @property
+    def arrival_by_index(self) -> np.ndarray:
+        """The earliest frame arrival of each emitted tick, by sample index modulo ARRIVAL_TICKS."""
+        return self.state.arrival_by_index
 
     @property
     def bad(self) -> dict[str, int]:
         """Bad frames so far by reason (dropped before alignment)."""
-        return {name: int(self.bad_counts[k + 1]) for k, name in enumerate(BAD_REASONS)}
+        return {name: int(self._tables.bad_counts[k + 1]) for k, name in enumerate(BAD_REASONS)}
 
     @property
     def frames_by_bus(self) -> dict[int, int]:
         """Frames received so far by bus number (all frames, good or bad)."""
-        out = {int(i) - 1: int(self.bus_counts[i]) for i in np.flatnonzero(self.bus_counts)}
+        bus_counts = self._tables.bus_counts
+        out = {int(i) - 1: int(bus_counts[i]) for i in np.flatnonzero(bus_counts)}
         for k, v in self._other_buses.items():
             out[k] = out.get(k, 0) + v
         return out
@@ -610,15 +709,15 @@ class TickAssembler:
         none of them had a frame or they are older than the last ``ARRIVAL_TICKS`` ticks."""
         if last < first:
             return np.inf
-        return float(self._arrival_span(self.arrival_by_index, first, last)[0])
+        return float(self._arrival_span(self.state.arrival_by_index, first, last)[0])
 
     def arrival_span(self, first: int, last: int) -> tuple[float, float]:
         """(:meth:`first_arrival`, :meth:`arrival_of` ``last``) in one kernel call."""
-        return self._arrival_span(self.arrival_by_index, first, last)
+        return self._arrival_span(self.state.arrival_by_index, first, last)
 
     def arrival_of(self, index: int) -> float:
         """The earliest frame arrival of tick ``index`` (inf if it had none)."""
-        return float(self.arrival_by_index[index % ARRIVAL_TICKS])
+        return float(self.state.arrival_by_index[index % ARRIVAL_TICKS])
 
     @classmethod
     def from_config(cls, config, codec: FrameCodec | None = None, use_jit: bool = True) -> "TickAssembler":
@@ -648,7 +747,7 @@ class TickAssembler:
 
         e = FrameBatch.empty()
         self._call_push(e, self._no_exp, -1, 0.0, 0.0)
-        self._arrival_span(self.arrival_by_index, 0, 0)
+        self._arrival_span(self.state.arrival_by_index, 0, 0)
         self._run(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, self.max_nch)),
                   np.zeros(0, np.uint8), np.zeros(0, np.bool_), np.zeros(0), False)
 
@@ -687,24 +786,22 @@ class TickAssembler:
             blocks = [TickBlock(idx, vals, valid, status, bool(reset0))]
         else:
             e = self._cuts[: nblk + 1].tolist()
-            reset = self._out[4]
+            reset = self._out.reset
             blocks = [TickBlock(idx[a:b], vals[a:b], valid[a:b], status[a:b], bool(reset[a]))
                       for a, b in zip(e[:-1], e[1:])]
         if k < g:  # the outputs filled up (a long gap bridged in one batch): go on from frame k
             sc = self._scratch
-            blocks += self._run(sc[1][k:g], sc[3][k:g], sc[6][k:g], sc[5][k:g], sc[4][k:g], sc[8][k:g], sc[7][k:g],
-                                False)
+            blocks += self._run(sc.bogie[k:g], sc.counter[k:g], sc.t[k:g], sc.values[k:g], sc.status[k:g],
+                                sc.fault[k:g], sc.arrival[k:g], False)
             self.pushed_head = self.head_index
         return blocks
 
     def _call_push(self, batch, exp, exp_scalar, a0, ak):
-        if self._push_state is None:
-            self._push_state = self._state_args()
         data = batch.data
         if data.dtype != np.uint8 or data.ndim != 2:
             data = np.ascontiguousarray(data, np.uint8).reshape(len(batch), -1)
         return self._push_kernel(batch.timestamp, batch.channel, batch.arbitration_id, batch.is_fd, batch.dlc,
-                                 batch.flags, data, exp, exp_scalar, float(a0), float(ak), *self._push_state)
+                                 batch.flags, data, exp, exp_scalar, float(a0), float(ak), *self._push_args)
 
     def flush(self) -> list[TickBlock]:
         """Emit every pending tick (end of a recording)."""
@@ -715,50 +812,46 @@ class TickAssembler:
         n = bogie.shape[0]
         blocks: list[TickBlock] = []
         start = 0
-        out_idx, out_values, out_valid, out_status, out_reset = self._out
+        o = self._out
+        istate = self.state.istate
         while True:
-            k, m = self._kernel(
-                bogie[start:], counter[start:], t[start:], vals[start:], status[start:], fault[start:], arr[start:],
-                flush, self.istate, self.fstate, self.cnt, self.cntb, self.params, self.col0, self.ncol, self.rate_hz,
-                self.last_values, self.run_missing, self.last_idx, self.last_t,
-                self.cand_valid, self.cand_idx, self.cand_t, self.cand_status, self.cand_fault, self.cand_values,
-                self.cand_arr, self.ring_values, self.ring_present, self.ring_status, self.ring_emitted_idx,
-                self.ring_emitted_valid, self.ring_arrival, self.arrival_by_index,
-                out_idx, out_values, out_valid, out_status, out_reset,
-            )
-            blocks.extend(_split(out_idx[:m], out_values[:m], out_valid[:m], out_status[:m], out_reset[:m]))
+            k, m = self._kernel(bogie[start:], counter[start:], t[start:], vals[start:], status[start:], fault[start:],
+                                arr[start:], flush, *self.state, *o)
+            blocks.extend(_split(o.idx[:m], o.values[:m], o.valid[:m], o.status[:m], o.reset[:m]))
             start += k
-            if start >= n and not (flush and self.istate[_NEXT] <= self.istate[_HEAD] and self.istate[_HAVE_HEAD]):
+            if start >= n and not (flush and istate[_NEXT] <= istate[_HEAD] and istate[_HAVE_HEAD]):
                 break
         return blocks
 
     # -- health -------------------------------------------------------------------------------
     @property
     def head_index(self) -> int | None:
-        return int(self.istate[_HEAD]) if self.istate[_HAVE_HEAD] else None
+        istate = self.state.istate
+        return int(istate[_HEAD]) if istate[_HAVE_HEAD] else None
 
     def health(self) -> dict:
         """Counters since start: frames, bad frames by reason, per-bogie lost/bridged ticks, etc."""
+        st = self.state
         per = {}
         for bi, b in enumerate(self.bogies):
             per[b] = {
-                "frames_ok": int(self.cntb[CB_FRAMES_OK, bi]),
-                "frames_faulted": int(self.cntb[CB_FAULT, bi]),
-                "lost_ticks": int(self.cntb[CB_LOST, bi]),
-                "bridged_ticks": int(self.cntb[CB_BRIDGED, bi]),
-                "missing_run_ticks": int(self.run_missing[bi]),
+                "frames_ok": int(st.cntb[CB_FRAMES_OK, bi]),
+                "frames_faulted": int(st.cntb[CB_FAULT, bi]),
+                "lost_ticks": int(st.cntb[CB_LOST, bi]),
+                "bridged_ticks": int(st.cntb[CB_BRIDGED, bi]),
+                "missing_run_ticks": int(st.run_missing[bi]),
             }
         return {
             "frames_total": int(self.frames_total),
             "frames_by_bus": {str(k): int(v) for k, v in sorted(self.frames_by_bus.items())},
             "bad_frames": {k: int(v) for k, v in self.bad.items()},
-            "duplicates": int(self.cnt[C_DUPLICATE]),
-            "out_of_order": int(self.cnt[C_OUT_OF_ORDER]),
-            "late": int(self.cnt[C_LATE]),
-            "counter_jumps": int(self.cnt[C_COUNTER_JUMP]),
-            "skipped_ticks": int(self.cnt[C_SKIPPED_TICKS]),
-            "resets": int(self.cnt[C_RESETS]),
-            "ticks_out": int(self.cnt[C_TICKS_OUT]),
+            "duplicates": int(st.cnt[C_DUPLICATE]),
+            "out_of_order": int(st.cnt[C_OUT_OF_ORDER]),
+            "late": int(st.cnt[C_LATE]),
+            "counter_jumps": int(st.cnt[C_COUNTER_JUMP]),
+            "skipped_ticks": int(st.cnt[C_SKIPPED_TICKS]),
+            "resets": int(st.cnt[C_RESETS]),
+            "ticks_out": int(st.cnt[C_TICKS_OUT]),
             "head_sample_index": self.head_index,
             "bogies": per,
         }
