@@ -566,7 +566,9 @@ def _parameters(kernel) -> tuple[str, ...]:
 _N_STATE, _N_OUT = len(AssemblerState._fields), len(TickOutputs._fields)
 assert _parameters(_assemble)[8:8 + _N_STATE] == AssemblerState._fields
 assert _parameters(_push_frames)[-1 - _N_OUT - _N_STATE:-1 - _N_OUT] == AssemblerState._fields
-assert len(_parameters(_push_frames)) == 11 + len(FrameTables._fields) + len(FrameScratch._fields) + _N_STATE + _N_OUT + 1
+# 11 batch arguments, the four tuples, cuts
+assert len(_parameters(_push_frames)) == 11 + sum(len(g._fields) for g in (FrameTables, FrameScratch, AssemblerState,
+                                                                          TickOutputs)) + 1
 
 
 BAD_REASONS = ("error_frame", "remote_frame", "unknown_id", "length", "wrong_bus", "crc")
