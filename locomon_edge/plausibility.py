@@ -34,9 +34,10 @@ out of the RLS).
     guard.counts                   # {"jump": n, "saturated": n, "kinematic_residual": n} frames, all bogies
     guard.health()                 # {"A": {"implausible_frames": n, "jump": n, ...}, ...}
 
-The per-block work is one numba kernel, :func:`plausibility_block`, with the plain numpy twin
-:func:`plausibility_block_py`. The first ``warmup_ticks`` after construction or :meth:`reset`
-only learn the scale (jumps of a tenth of the range still count).
+The per-block work is one numba kernel, :func:`plausibility_block` (tested against the
+vectorised numpy formulation in ``tests/oracles/plausibility.py``). The first ``warmup_ticks``
+after construction or :meth:`reset` only learn the scale (jumps of a tenth of the range still
+count).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ class PlausibilitySettings:
 
 
 def parse_plausibility(sec) -> PlausibilitySettings:
-    """Validate the ``plausibility`` section (a :class:`locomon_edge._validate.Section`)."""
+    """Validate the ``plausibility`` section (a :class:`locomon_edge.schema.Section`)."""
     d = PlausibilitySettings()
     jump = sec.float("jump_factor", d.jump_factor, min=1.0)
     frac = sec.float("min_fraction", d.min_fraction, positive=True, max=1.0)
@@ -241,73 +242,6 @@ def plausibility_block(v, valid, reset, last, scale, seen, warmup_ticks, rng, pa
     return total
 
 
-def plausibility_block_py(v, valid, reset, last, scale, seen, warmup_ticks, rng, par, fit_ptr, fit_cols, frame_ptr,
-                          frame_cols, r_ptr, r_col, r_dat, r_sd, r_bogie, r_mean, counts, out_v, out_valid):
-    """numpy twin of :func:`plausibility_block`, tick by tick (vectorised over channels)."""
-    n, n_ch = v.shape
-    n_bus = valid.shape[1]
-    if reset:
-        last[:] = np.nan
-    thr = par[P_RTHR]
-    n_res = len(r_ptr) - 1
-    flag = np.zeros((n, n_bus), np.int64)
-    for t in range(n):
-        with np.errstate(invalid="ignore"):
-            if seen + t >= warmup_ticks:
-                lim = par[P_JUMP] * np.where(np.isnan(scale), np.nan, np.maximum(scale, par[P_FLOOR]))
-            else:
-                lim = par[P_WARMFRAC] * rng
-            lim = np.where(np.isfinite(lim), lim, np.inf)
-            d = np.abs(v[t] - last)
-            at_range = np.abs(v[t]) >= 0.99 * rng
-        for b in range(n_bus):
-            cols = fit_cols[fit_ptr[b]:fit_ptr[b + 1]]
-            if cols.size == 0:
-                continue
-            known = np.isfinite(d[cols]) & np.isfinite(lim[cols])
-            nk = int(known.sum())
-            nbig = int(((d[cols] > lim[cols]) & known).sum())
-            nv = int(np.isfinite(v[t, cols]).sum())
-            if nk >= 2 and nbig >= par[P_MINFRAC] * max(nk, 1):
-                flag[t, b] |= _JUMP
-            if nv >= 2 and int(at_range[cols].sum()) >= par[P_MINFRAC] * max(nv, 1):
-                flag[t, b] |= _SAT
-        if thr > 0 and n_res > 0:
-            z = np.full(n_res, -1.0)
-            for i in range(n_res):
-                sl = slice(r_ptr[i], r_ptr[i + 1])
-                r = float(v[t, r_col[sl]] @ r_dat[sl])  # NaN where a channel is lost
-                if not np.isfinite(r):
-                    continue
-                if not np.isfinite(r_mean[i]):
-                    r_mean[i] = r
-                    continue
-                inc = r - r_mean[i]
-                z[i] = abs(inc) / r_sd[i]
-                r_mean[i] += par[P_RALPHA] * float(np.clip(inc, -thr * r_sd[i], thr * r_sd[i]))
-            i = int(np.argmax(z))
-            if z[i] > thr:
-                flag[t, r_bogie[i]] |= _RESID
-        if not flag[t].any():
-            fin = np.isfinite(d)
-            fresh = fin & np.isnan(scale)
-            old = fin & ~fresh
-            scale[fresh] = d[fresh]
-            scale[old] = scale[old] + (1.0 / par[P_TAU]) * (d[old] - scale[old])
-        last[:] = v[t]
-    out_v[...] = v
-    out_valid[...] = valid
-    for b in range(n_bus):
-        rows = np.flatnonzero(flag[:, b])
-        counts[0, b] += rows.size
-        for k in range(counts.shape[0] - 1):
-            counts[1 + k, b] += int(np.count_nonzero(flag[:, b] & (1 << k)))
-        if rows.size:
-            out_v[np.ix_(rows, frame_cols[frame_ptr[b]:frame_ptr[b + 1]])] = np.nan
-            out_valid[rows, b] = False
-    return int(np.count_nonzero(flag))
-
-
 def residual_rows(kinematics, rtol: float = 1e-9):
     """(rows, R) of the rigid-fit residual projector R = I - H H^+ over the kinematics' fitted
     channels: ``rows`` the channel columns (full index) with R_cc > rtol (redundant channels),
@@ -395,10 +329,6 @@ class FramePlausibility:
         """Implausible frames by reason, summed over the bogies (a frame failing two checks counts
         under both; :meth:`health` has each bogie's frames)."""
         return {r: int(self._counts[1 + k].sum()) for k, r in enumerate(REASONS)}
-
-    @property
-    def counts_by_bogie(self) -> dict[str, dict[str, int]]:
-        return {b: {r: int(self._counts[1 + k, i]) for k, r in enumerate(REASONS)} for i, b in enumerate(self.bogies)}
 
     def _buffers(self, n: int):
         if self._bufs[0].shape[0] < n:
