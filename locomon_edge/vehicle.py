@@ -524,7 +524,7 @@ def parse_commissioning(sec: Section, vehicle: Vehicle, path: str) -> Commission
 
         schema_version: 1
         vehicle_id: <vehicle.id>          # must match the config's vehicle
-        date: "2026-12-13"                # optional, free text
+        date: "YYYY-MM-DD"                # optional, free text
         method: "..."                     # optional, free text
         uncertainty: {gain: 0.001, position_m: 0.001, axis_rad: 0.001}   # 1-sigma (optional)
         channels:                         # any subset of the vehicle's channels, by channel name
