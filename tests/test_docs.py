@@ -84,7 +84,7 @@ def package_rooms(private: bool) -> set[str]:
 
 def linked_pages(cell: str, base: Path) -> list[Path]:
     return [base / target.split("#")[0] for target in re.findall(r"\]\(([^)]+)\)", cell)
-            if not target.startswith(("http:", "https:"))]
+            if not target.startswith(("http:", "https:", "#"))]
 
 
 # --- the protocol table -------------------------------------------------------------------------

@@ -9,10 +9,13 @@ layer or a lower one (docs/architecture.md, "Layers and the import rule"):
     L2 adapters    config (YAML), DBC, recordings, Zenoh session configs, the pipeline's factories
     L3 apps        shell (the daemon), analyze, check_config, cab, depot, cli
 
-Every import counts: module level, inside functions, ``from . import x``. Only the module named is
-a dependency, not the packages above it (whose ``__init__`` Python also runs). A new module fails
-the test until it is placed in :data:`LAYERS`. A known exception lives in :data:`ALLOWED` with its
-reason; an entry that no longer matches anything fails too, so the list only shrinks.
+Every import counts: module level, inside functions, ``from . import x``, and
+``importlib.import_module`` of a constant name (the strings of cli's ``COMMANDS`` table are
+checked on their own). Only the module named is a dependency, not the packages above it (whose
+``__init__`` Python also runs). A new module fails the test until it is placed in :data:`LAYERS`.
+A known exception lives in :data:`ALLOWED` with its reason; an entry that no longer matches
+anything fails too, so the list only shrinks. Nothing is printed on success; a failure lists
+every violation as ``module -> imported (rule)``.
 """
 
 from __future__ import annotations
@@ -126,7 +129,7 @@ ALLOWED: list[tuple[tuple[str, ...], str, str]] = [
     (("core", "core.*"), "daemon_settings",
      "the core reads daemon.short_gap_ms through short_gap_s(); the config should resolve it "
      "into the signal chain's own settings"),
-    (("ticks", "assembly.*"), "frames.dbc",
+    (("ticks",), "frames.dbc",
      "TickAssembler.from_config loads the DBC when called without a codec (pipeline.build does "
      "so); the DBC load belongs in pipeline.build.assembler"),
 ]
@@ -224,7 +227,18 @@ def imports_of(module: Module, known: set[str]) -> list[Import]:
                 internal(node.module.split(".")[1:], names, node.lineno)
             else:
                 found.append(Import(node.module, False, node.lineno))
+        elif (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)
+              and isinstance(node.args[0].value, str) and _callee(node.func) in ("import_module", "__import__")):
+            parts = node.args[0].value.split(".")  # importlib.import_module("locomon_edge.x")
+            if parts[0] == "locomon_edge":
+                internal(parts[1:], None, node.lineno)
+            elif parts[0]:
+                found.append(Import(node.args[0].value, False, node.lineno))
     return found
+
+
+def _callee(func: ast.expr) -> str:
+    return func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
 
 
 def file_calls(tree: ast.AST) -> list[tuple[str, int]]:
@@ -374,6 +388,7 @@ def test_the_walk_sees_function_level_and_relative_imports(tmp_path):
     (pkg / "shell" / "__init__.py").write_text("")
     (pkg / "shell" / "x.py").write_text("from .. import analyze\nfrom numba import njit\n")
     (pkg / "analyze.py").write_text("import locomon_edge.cab.cli\n")
+    (pkg / "check_config.py").write_text("import importlib\nimportlib.import_module('locomon_edge.shell.x')\n")
     modules = package_modules(pkg)
     modules["cab.cli"] = Module("cab.cli", pkg / "cab.py", False, ast.parse(""))
     found = {(shown(n), w) for n, w, _rule in violations(modules)}
@@ -382,3 +397,4 @@ def test_the_walk_sees_function_level_and_relative_imports(tmp_path):
     assert ("shell.x", "analyze") in found  # apps do not import each other
     assert ("shell.x", "numba") in found
     assert ("analyze", "cab.cli") in found
+    assert ("check_config", "shell.x") in found
