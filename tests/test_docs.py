@@ -1,7 +1,8 @@
 """The documentation kept true by the source: the protocol table against protocol.py, the README's
 tour and architecture.md's rooms against the package's files, the README's set-up commands
 against .ci/run, and the writing rules (no time of day, issue number or first person in the
-reference pages; no issue number or date in the package's comments and docstrings)."""
+reference pages; no issue number or date anywhere in the package's source, comments and
+docstrings included)."""
 
 from __future__ import annotations
 
@@ -35,10 +36,12 @@ DATE = re.compile(r"\b20\d\d-[01]\d-[0-3]\d\b")
 # Mentions in the package's source still to be fixed: (file under locomon_edge/, text, why kept).
 # An entry that matches nothing fails, so the list only shrinks.
 PENDING_MENTIONS: list[tuple[str, str, str]] = [
-    ("dsp.py", "issue 3", "section heading of the module docstring; file being edited on another branch"),
-    ("kinematics.py", "issue 3", "section heading of the module docstring; file being edited on another branch"),
-    ("estimation/rls.py", "issue 3", "two section headings of the module docstring; file being edited on another branch"),
-    ("shell/runtime.py", "2026-12-13", "comment on latency_last_sample_ms; file being split on another branch"),
+    ("dsp.py", "issue 3", "a heading of the module docstring; fixed on a branch not merged yet"),
+    ("kinematics.py", "issue 3", "a heading of the module docstring; fixed on a branch not merged yet"),
+    ("estimation/rls.py", "issue 3",
+     "two headings of the module docstring; the module is being edited on another branch"),
+    ("shell/runtime.py", "2026-12-13",
+     "the comment on latency_last_sample_ms; the module is being split on another branch"),
 ]
 
 
@@ -47,7 +50,8 @@ PENDING_MENTIONS: list[tuple[str, str, str]] = [
 def table_after(text: str, heading: str) -> list[list[str]]:
     """The cells of the first markdown table under ``heading`` (header and separator dropped)."""
     lines = text.splitlines()
-    start = next(i for i, line in enumerate(lines) if line.strip() == heading)
+    start = next((i for i, line in enumerate(lines) if line.strip() == heading), None)
+    assert start is not None, f"no heading {heading!r}"
     rows = []
     for line in lines[start + 1:]:
         if line.startswith("|"):

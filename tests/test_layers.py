@@ -149,10 +149,6 @@ class Module:
     is_package: bool
     tree: ast.Module
 
-    @property
-    def shown(self) -> str:
-        return self.name or "__init__"
-
 
 def shown(name: str) -> str:
     return name or "__init__"
