@@ -35,8 +35,8 @@ multiply-adds) and two triangular solves. A tick with weight 0 is skipped entire
 forgetting either: a gated vehicle keeps its memory); so is a tick whose X or Y is not finite
 (counted). The state after a block does not depend on how ticks were split into calls.
 
-Uncertainty (issue 3 item 5), streaming, honest for coloured residuals
-------------------------------------------------------------------------
+Uncertainty: streaming, honest for coloured residuals
+----------------------------------------------------
 Residuals e_i = y_i - x_i^T theta_ref (theta_ref: the estimate at the start of the batch) give
 the score ``s_i = w_i x_i e_i``. The scores are summed over *batches* of ``batch_ticks`` used
 ticks (longer than the correlation time of the band-limited residual); at the end of a batch
@@ -55,8 +55,8 @@ the prior fixes shows the prior's spread). :meth:`RecursiveLeastSquares.std_whit
 white-noise formula sqrt(sigma^2 diag P), kept for comparison (it is far too small on
 band-passed data).
 
-Bias compensation (errors in variables, issue 3 item 8b)
---------------------------------------------------------
+Bias compensation (errors in variables)
+---------------------------------------
 With regressor noise covariance Sigma_xx (per tick, n x n) and noise cross-covariance
 sigma_xy between regressors and output, both supplied by the caller, E[w x x^T] over-counts
 the information by SW * Sigma_xx (SW = discounted weight sum) and
