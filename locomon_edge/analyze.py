@@ -28,9 +28,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--block-ticks", type=int, default=200,
                    help="ticks per core step (default 200): a channel table is stepped in blocks of N; a CAN log "
                         "is read 4 N frames at a time and stepped on the blocks each read completes")
-    p.add_argument("--grid-ticks", type=int, default=None,
-                   help="cut the blocks on a grid of N ticks of the sample clock, as the daemon does (its "
-                        "daemon.block_ms of samples: 10 at 1 kHz gives the daemon's blocks); default: no grid")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -327,10 +324,10 @@ def build_report(core, cfg, t_hist, hist, n_ticks, input_path, truth=None, extra
     return report
 
 
-def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int = 200, progress: bool = True,
-            grid_ticks: int | None = None):
-    """Run the daemon's chain over INPUT; returns (report, t_hist, hist). ``grid_ticks``: step the
-    core on blocks cut on this grid of the sample clock (see ``--grid-ticks``)."""
+def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int = 200, progress: bool = True):
+    """Run the daemon's chain over INPUT; returns (report, t_hist, hist). The core's results do not
+    depend on how the ticks are cut into blocks, so ``block_ticks`` sets only how much is read and
+    stepped at a time."""
     import numpy as np
 
     from .core import MonitoringCore
@@ -338,7 +335,6 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
     from .pipeline import build
     from .pipeline.driver import FramePipeline, expected_bogie
     from .pipeline.processing import Processing
-    from .ticks import BlockGrid
 
     input_path = Path(input_path)
     if not input_path.is_file():
@@ -360,12 +356,9 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
     asm = None
     if suffix in (".blf", ".asc", ".log"):
         asm = build.assembler(cfg)
-    if grid_ticks is not None and grid_ticks < 1:
-        raise InputError(f"--grid-ticks must be >= 1 (got {grid_ticks})")
     if block_ticks < 1:
         raise InputError(f"--block-ticks must be >= 1 (got {block_ticks})")
-    grid = BlockGrid(grid_ticks) if grid_ticks is not None else None
-    pipe = FramePipeline(processing, asm, grid, cell_ticks=build.grid(cfg).ticks, on_block=watch,
+    pipe = FramePipeline(processing, asm, None, cell_ticks=build.grid(cfg).ticks, on_block=watch,
                          stamp_utc=False)
     if asm is None:
         n_total, blocks = table_blocks(input_path, cfg.vehicle, cfg.can.sample_rate_hz, block_ticks)
@@ -479,7 +472,7 @@ def main(args: argparse.Namespace) -> int:
     overrides = {"sensors.layout": args.layout} if args.layout else None
     cfg = load_config(args.config, overrides)
     truth = load_truth(args.truth) if args.truth else None
-    report, t_hist, hist = analyze(args.input, cfg, truth, args.block_ticks, not args.no_progress, args.grid_ticks)
+    report, t_hist, hist = analyze(args.input, cfg, truth, args.block_ticks, not args.no_progress)
     write_report(report, args.report)
     if args.plots:
         plot_report(report, t_hist, hist, args.plots)
