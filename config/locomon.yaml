@@ -10,7 +10,7 @@
 # Element ids: <bogie>.<kind>.<position>, e.g. A.yaw_damper.L, B.primary_spring.4R.
 # Channel names: <bogie>.<sensor>.<axis>, e.g. A.axlebox_1L.z.
 # Values the paper (Liu & Bevan 2025, Table 1) gives are marked [T1]; all others are this
-# project's engineering assumptions for a 126 t Co-Co freight locomotive, listed in README.
+# project's engineering assumptions for a 126 t Co-Co freight locomotive, listed in docs/vehicle.md.
 
 schema_version: 1
 
@@ -162,7 +162,7 @@ reference:
 commissioning:
   file: null                            # relative to this file, e.g. commissioning/<vehicle id>.yaml
 
-# Fault detection and isolation (locomon_edge/diagnosis; README "Fault detection and isolation").
+# Fault detection and isolation (locomon_edge/diagnosis; docs/diagnosis.md).
 # A band is a limit on r = estimate / reference (reference: the commissioning baseline where
 # recorded, else Table 1) of the value the named group reads: an axle or pair average reads the
 # average, so one of two yaw dampers failed reads 0.5 and one of an axle's bushings x2 reads 1.5.
@@ -287,7 +287,7 @@ diagnosis:
     # three link velocities are nearly dependent (V1 - V2 + V3 ~ 0; the Cmz estimates correlate -0.85/+0.75):
     # the 1 % accelerometer scale factors then bias single Cmz by up to -0.6 without a commissioning record
     # (training seeds 1-7 at 80-120 km/h and 8-19 at 110 km/h: healthy 0.39-1.51; failed -0.21..0.28;
-    # with the record healthy >= 0.74). README "Weak estimates".
+    # with the record healthy >= 0.74). docs/diagnosis.md, "Weak estimates".
     motor_link_vertical_damping:
       damping:
         - {name: failed, below: 0.40, severity: maintenance,
@@ -403,8 +403,8 @@ modules:
   # velocities are nearly dependent near 100 km/h). Needs the motor's mass and pitch inertia.
   # With one motor accelerometer the motor's motion at the axle comes from the wheelset through the
   # motor bearings; their compliance (the configured 200 MN/m each) is modelled (bearing_compliance,
-  # default for about: axle): through the sensors Kmz within 0.8 % and Cmz within 2.4 % (README
-  # "Accuracy"; taken as rigid, Cmz read +2..+17 % high); a failed link damper reads ~0.
+  # default for about: axle): through the sensors Kmz within 0.8 % and Cmz within 2.4 % (docs/results/
+  # accuracy.md; taken as rigid, Cmz read +2..+17 % high); a failed link damper reads ~0.
   motor_link_1:
     enabled: true
     output: {body: traction_motor, axle_slot: 1, dof: pitch, about: axle}

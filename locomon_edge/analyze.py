@@ -1,7 +1,7 @@
 """``locomon-edge analyze INPUT --config CONFIG --report OUT.json [--truth truth.json] [--plots DIR]``
 
 Runs the daemon's own :class:`~locomon_edge.core.MonitoringCore` over a recording, faster than
-real time, and writes a JSON report (schema in README, "## analyze report"). INPUT is a CAN log
+real time, and writes a JSON report (schema in docs/analyze.md). INPUT is a CAN log
 (``.blf``, ``.asc``, candump ``.log``: decoded with the DBC through the daemon's tick assembler)
 or a channel table in SI units (``.npz`` or ``.csv``: a time column ``t`` in s and one column
 per channel, named as in the config). Only argparse is imported at module level.

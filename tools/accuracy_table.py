@@ -1,4 +1,4 @@
-"""Acceptance table of the estimation core (issue 3), generated, not typed.
+"""Acceptance table of the estimation core, generated, not typed.
 
     python tools/accuracy_table.py [--work DIR] [--duration-s S] [--reuse] [--page PAGE.md | --no-page] [--json OUT.json]
                                    [--systematic-draws K]
@@ -15,7 +15,7 @@ modules (shipped on) against the vertical module's single Kmz/Cmz. Writes a JSON
 docs/results/accuracy.md between the ``<!-- accuracy-table:begin -->`` and
 ``<!-- accuracy-table:end -->`` markers.
 
-Bounds (issue 3 "Acceptance"): |error_pct| <= 3 for the strong-signal parameters (Kpx, end-axle
+Acceptance bounds: |error_pct| <= 3 for the strong-signal parameters (Kpx, end-axle
 Kpy, Csy, Kmz, Cmz, Ksz mean), <= 5 for Kpz, Cpz and the yaw damper Csx, <= 10 for the weak-signal
 ones (middle-axle Kpy, Ksy); on `paper-fault-case` the bound applies to (sensor-driven -
 ground-truth-driven) estimate error.

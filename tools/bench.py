@@ -1,4 +1,4 @@
-"""Benchmarks of issue 7: RLS against padasip and numpy, the core, analyze, the live daemon, the simulator.
+"""Benchmarks: RLS against padasip and numpy, the core, analyze, the live daemon, the simulator.
 
     python tools/bench.py [--quick] [--json OUT] [--check BASELINE.json] [--vcan] [--page [docs/results/performance.md]]
 

@@ -2,7 +2,7 @@
 
     python tools/bench_rls.py [--quick] [--block 100] [--read-ticks 250] [--json OUT]
 
-Figures (issue 7), measured in this process on the same data, call pattern of the product
+Figures, measured in this process on the same data, call pattern of the product
 (blocks of ``--block`` ticks, default 100):
 
 * ``rls_speedup_vs_padasip``: time per update of padasip ``FilterRLS.run`` over ours;
@@ -17,7 +17,7 @@ Ours is timed with lambda = 1 (the paper's and the default setting) in blocks of
 ticks with ``theta`` read every ``--read-ticks`` (default 250: the daemon judges the estimates
 every 250 ticks; the headline), solved after every block (worst case), and with lambda = 0.9999;
 a block-size sweep (10-tick blocks: the daemon's 10 ms replay slices) shows the per-call fixed
-cost (~1 us dispatch + kernel set-up; see README "## Performance"). padasip and numpy run with
+cost (~1 us dispatch + kernel set-up; see docs/results/performance.md). padasip and numpy run with
 the same lambda. All timings are the best of several
 runs of this thread's CPU time (``time.thread_time``), peak included: the machine may be shared,
 and wall time on a loaded 2-core box measures the other users as much as the code.

@@ -1,4 +1,4 @@
-"""Detection matrix (issue 4 acceptance): simulator -> MonitoringCore -> Diagnoser, per layout.
+"""Detection matrix (the diagnosis acceptance): simulator -> MonitoringCore -> Diagnoser, per layout.
 
     python tools/detection_matrix.py [--full] [--commissioning] [--layouts recommended paper] [--json OUT.json]
                                      [--page [docs/results/detection-matrix.md]]

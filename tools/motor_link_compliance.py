@@ -6,7 +6,7 @@ RUN_DIR: a simulator run (channels.npz, commissioning.yaml, truth.npz). The core
 recommended layout, with the run's commissioning record unless ``--no-record``) turns the channels
 into body accelerations; then, per motor (scipy, not the product's chain: 1.5-25 Hz Butterworth
 order 3, derivative form, trapezoid integration, batch least squares), the moment balance about the
-axle (README "Estimation core", per-motor modules)
+axle (docs/estimation.md, per-motor modules)
 
     Y = I_axle (w . a_motor) = -lm (Kmz Dmz + Cmz Vmz)
 

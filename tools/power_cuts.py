@@ -19,7 +19,7 @@ until the depot holds every outbox record. Compared with the uninterrupted run:
   severity, condition) and order to the uninterrupted run's outbox alarm events.
 
 The restarted daemon continues a replay of the checkpoint's own recording after the
-checkpoint's sample index (README "Robustness and security").
+checkpoint's sample index (docs/daemon.md; results in docs/results/robustness.md).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
     python tools/simulate.py --report-modes [SCENARIO.yaml]     # modes, critical speeds, bus load
 
 Outputs in DIR: recording.blf (CAN FD, channel 0 = can0 = bogie A, 1 = can1 = bogie B),
-recording.log (candump, with --log), channels.npz, truth.npz, truth.json (see README "## Simulator").
+recording.log (candump, with --log), channels.npz, truth.npz, truth.json (see docs/simulator.md).
 """
 
 from __future__ import annotations

@@ -163,7 +163,7 @@ def soak(minutes: float, recording: Path | None = None, log=print, block_ticks: 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=5.0, help="run length (CI: 5; README figure: 60)")
+    p.add_argument("--minutes", type=float, default=5.0, help="run length (CI: 5; the docs/results/robustness.md figure: 60)")
     p.add_argument("--recording", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--max-rss-growth-mib", type=float, default=5.0)

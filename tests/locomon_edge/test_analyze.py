@@ -34,7 +34,7 @@ def entries(report):
 @pytest.mark.slow
 def test_short_recording_gives_the_strong_signal_parameters(recording, tmp_path):
     """20 s (16 s used): the strong-signal parameters within 8 % of the truth (the 108 s
-    acceptance table in README holds the tighter bounds), on both bogies."""
+    acceptance table in docs/results/accuracy.md holds the tighter bounds), on both bogies."""
     rep = tmp_path / "r.json"
     rc = cli_main(["analyze", str(recording / "channels.npz"), "--report", str(rep), "--truth",
                    str(recording / "truth.json"), "--no-progress", "--plots", str(tmp_path / "plots")])
@@ -93,7 +93,7 @@ def test_csv_equals_npz_and_paper_layout_reports_what_it_cannot_see(recording, t
 @pytest.mark.slow
 def test_ground_truth_drive_recovers_the_simulated_elements(recording):
     """The modules on true motions: exact on everything the paper's model represents (the per-motor
-    modules, not in the paper, within 1 %: README "Accuracy", *motor truth*)."""
+    modules, not in the paper, within 1 %: docs/results/accuracy.md, *motor truth*)."""
     from truth_drive import truth_drive
 
     rep, _, _ = truth_drive(recording, load_config(), truth_json=load_truth(recording / "truth.json"))

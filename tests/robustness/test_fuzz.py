@@ -1,6 +1,6 @@
 """Frame fuzzing through the daemon's path (live parser -> assembler -> grid -> core + diagnosis):
 rejected junk is counted by reason and changes nothing; implausible well-formed frames are
-counted and caught. The full million-frame run is ``python tools/fuzz_frames.py`` (README)."""
+counted and caught. The full million-frame run is ``python tools/fuzz_frames.py`` (docs/results/robustness.md)."""
 
 from __future__ import annotations
 

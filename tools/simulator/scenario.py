@@ -1,6 +1,6 @@
 """Scenario YAML -> validated :class:`Scenario` (every problem names its key path, all reported at once).
 
-Keys (defaults in brackets; every value the paper does not give is listed in README "## Simulator"):
+Keys (defaults in brackets; every value the paper does not give is listed in docs/simulator.md):
 
     name, description
     config: path of the vehicle config, relative to the scenario file [config/locomon.yaml]
