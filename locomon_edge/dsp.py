@@ -459,6 +459,12 @@ class MotionChain:
         self._impulse = None
 
     @property
+    def zi(self) -> np.ndarray:
+        """(n_sections, 2) steady state of :attr:`sos` for a unit step (``sosfilt_zi``): a (re)start
+        at value x0 sets each section's state to ``zi * x0``."""
+        return self._zi
+
+    @property
     def slot_names(self) -> tuple[str, str, str]:
         return ("velocity", "acceleration", "jerk") if self.derivative else ("displacement", "velocity", "acceleration")
 

@@ -285,6 +285,21 @@ class Kinematics:
             self.quantities.append(QuantityObservability(name, float(frac), unobs))
 
     @property
+    def M_sparse(self) -> Csr:
+        """:attr:`M` in sparse rows over the used channels (as :meth:`quantities` applies it)."""
+        return self._M
+
+    @property
+    def Q_sparse(self) -> Csr:
+        """:attr:`Q` in sparse rows over the used channels (the angular accelerations)."""
+        return self._Q
+
+    @property
+    def N_sparse(self) -> Csr:
+        """:attr:`N` in sparse rows over the angles (the gravity correction)."""
+        return self._N
+
+    @property
     def unobserved_dofs(self) -> tuple[str, ...]:
         """Body DOFs no fitted channel sees (wholly or as part of a combination)."""
         return tuple(self.index.name(j) for j in range(self.index.n) if not self.observed_dof[j])

@@ -1042,6 +1042,34 @@ class RecursiveLeastSquares:
         return self._P_ro
 
     @property
+    def theta_valid(self) -> bool:
+        """True when the state's theta is the solution of its information (no solve pending)."""
+        return self._theta_valid
+
+    @property
+    def p_valid(self) -> bool:
+        """True when the state's P is the covariance of its information (no solve pending)."""
+        return self._p_valid
+
+    @property
+    def P_stored(self) -> np.ndarray:
+        """The state's P array itself (read-only view, no solve): equal to :attr:`P` only while
+        :attr:`p_valid`."""
+        return self._P_ro
+
+    def mark_updated(self) -> None:
+        """The packed state was updated in place from outside (a kernel over the shared buffer,
+        e.g. the core's fused step): theta and P are to be solved again."""
+        self._p_valid = False
+        self._theta_valid = False
+
+    def mark_solved(self, p_current: bool) -> None:
+        """The packed state was solved in place from outside (:func:`rls_solve_many`): theta is
+        current, and P when ``p_current``."""
+        self._theta_valid = True
+        self._p_valid = bool(p_current)
+
+    @property
     def n_updates(self) -> int:
         """Ticks used (weight > 0) since reset."""
         return int(self.stats[N_USED])

@@ -33,6 +33,13 @@ class Core(Protocol):
     """What :class:`Processing` needs of the monitoring core (:class:`~locomon_edge.core.MonitoringCore`
     or a test's stand-in)."""
 
+    modules: list
+    """The estimated modules, each with ``key`` ("<bogie>.<module>"), ``rls`` (``state_dict()`` /
+    ``load_state_dict()``) and ``known_acc`` (ndarray); empty when the core has none."""
+
+    def channel_columns(self, module_key: str) -> np.ndarray:
+        """The channel columns (``Vehicle.channels_all`` order) the module reads."""
+
     def step(self, block) -> None:
         """Take one TickBlock of samples into the state."""
 
@@ -97,9 +104,8 @@ class Processing:
         then raised false suspension alarms after it recovered). The RLS state of each module is kept
         at every window end; when a fault is newly confirmed, the modules reading that channel go
         back to their state from before its first bad window."""
-        modules = getattr(self.core, "modules", None)
-        needs = getattr(self.core, "_needs", None)
-        if not modules or needs is None:
+        modules = self.core.modules
+        if not modules:
             return
         faults = self.report.faults if self.report is not None else None
         if not faults and not self._known_faults:  # the usual case: no fault before or now
@@ -112,7 +118,7 @@ class Processing:
             cols = {self._col_of[ch] for ch in new if ch in self._col_of}
             snap = self._snapshots[-int(self.sensors.limits.raise_windows)]
             for m in modules:
-                if m.key in snap and cols & set(np.asarray(needs[m.key][1]).tolist()):
+                if m.key in snap and cols & set(np.asarray(self.core.channel_columns(m.key)).tolist()):
                     rls_state, known = snap[m.key]
                     self._version += 1
                     m.rls.load_state_dict(rls_state)

@@ -78,7 +78,7 @@ def test_sensor_fault_alarm_freeze_and_recovery(kind, config, table):
     name = "B.concentrator" if kind == "concentrator" else CHANNEL
     assert any(name in e["alarm"]["components"] for e in sensor), [e["alarm"]["components"] for e in sensor]
     # the estimates that depend on it are frozen late in the fault ...
-    dep = proc.core._needs
+    dep = proc.core.needs
     deps = [m.key for m in proc.core.modules if (kind == "concentrator" and m.bogie == "B") or
             (kind != "concentrator" and [c.name for c in config.vehicle.channels_all].index(CHANNEL) in dep[m.key][1])]
     assert deps

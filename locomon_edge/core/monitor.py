@@ -20,7 +20,7 @@ for bridged/invalid ticks, for the chain's settling time after a (re)start and f
 Parameters are estimated relative to their reference (column j scaled by theta_ref_j), which
 keeps the RLS well conditioned across 1e4 N s/m dampers and 3e7 N/m bushings.
 
-The channel path runs as one jitted call per block (:mod:`locomon_edge.core_kernel`: every RLS
+The channel path runs as one jitted call per block (:class:`~locomon_edge.core.fused.FusedStep`: every RLS
 is a view into one packed array); ``fused=False`` keeps the staged form above, stage by stage,
 as its twin (same state layout, so checkpoints move between the two). Frame plausibility
 (:mod:`locomon_edge.plausibility`, ``core.plausibility.counts``: implausible frames by reason)
@@ -33,85 +33,28 @@ the model's own error, because both paths see the same filter H.
 
 from __future__ import annotations
 
-import dataclasses
-import operator
-from dataclasses import dataclass
+from collections.abc import Mapping
+from types import MappingProxyType
 
 import numpy as np
 
-from . import core_kernel as ck
-from ._blas import single_threaded_blas
-from .daemon_settings import short_gap_s
-from .dsp import MotionChain
-from .estimation.rls import (CFG_LEN, F_P_OK, F_WHITE, N_USED, S_MAT, S_N, S_OFF, S_VEC, S_WANT, RecursiveLeastSquares,
-                             TrackingRLS, packed_layout, rls_solve_many)
-from .identifiability import ModuleIdentifiability, analyse_module, resolution
-from .kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos, relative_row
-from .modules import (ModuleSpec, bearing_compliance_terms, element_direction, frame_side, module_lever, output_weights,
-                      parameter_elements, reference_value)
-from .plausibility import FramePlausibility
-from .records import ParameterEstimate
-from .ticks import TickBlock
+from .._blas import single_threaded_blas
+from ..daemon_settings import short_gap_s
+from ..dsp import MotionChain
+from ..estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
+from ..identifiability import analyse_module
+from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
+from ..modules import bearing_compliance_terms
+from ..plausibility import FramePlausibility
+from ..records import ParameterEstimate
+from ..ticks import TickBlock
+from . import fused_kernel as ck
+from .fused import FusedStep
+from .layout import ModuleRuntime, estimate_layout, known_sources, module_functionals, noise_model
+from .packed import _FAST_RECORDS, PackedEstimates
+from .state import flatten, restore, unflatten
 
 STATE_VERSION = 2  # 2: the motion chain runs on the used channels (its states are per channel)
-_ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(ParameterEstimate))
-# estimates() builds ~90 records a call; a frozen dataclass's __init__ sets each field through
-# object.__setattr__ (~1.7 us a record). A plain record (no __slots__, no __post_init__) is
-# equally made by filling its __dict__, as copy and pickle do (tested equal to the constructor's).
-_VALID_FLAGS = operator.attrgetter("_theta_valid", "_p_valid")  # an estimator's lazy-solve flags
-_FAST_RECORDS = not hasattr(ParameterEstimate, "__slots__") and not hasattr(ParameterEstimate, "__post_init__")
-
-
-@dataclass
-class ModuleRuntime:
-    """One module of one bogie: its columns in the quantity vector, references, RLS."""
-
-    bogie: str
-    spec: ModuleSpec
-    q_cols: np.ndarray  # (n_params,) index of each column's quantity
-    slots: np.ndarray  # (n_params,) 0 stiffness, 1 damping
-    q_out: int
-    inertia: float
-    reference: np.ndarray  # (n_params,) SI
-    scale: np.ndarray  # (n_params,) normalisation (Table 1 reference)
-    elements: tuple[tuple[str, ...], ...]
-    rls: RecursiveLeastSquares
-    ident: ModuleIdentifiability | None = None
-    frozen: bool = True
-    known_cols: np.ndarray = None  # (n_known,) quantity index of each known term
-    known_slots: np.ndarray = None
-    known_ref: np.ndarray = None  # reference value of each known term's coefficient
-    known_acc: np.ndarray = None  # (n_known, n_params): discounted sum of w x' x_known
-    slot_index: list = None  # per slot (0, 1): (column positions, quantity indices)
-    comp: tuple = None  # bearing compliance (channels only): (q_bear (n_p,), q_motor_z, cx (n_p,), cy)
-    comp_hist: np.ndarray = None  # (2, 2 n_p + 2) its raw values at t-1, t-2 (see _compliant_xy)
-
-    @property
-    def key(self) -> str:
-        return f"{self.bogie}.{self.spec.name}"
-
-
-
-def module_functionals(vehicle, index: DofIndex, bogie: str, spec: ModuleSpec):
-    """Rows over the DOFs: one per parameter (eq. (1) of modules.py), then the output functional
-    w (``modules.output_weights``: the output DOF of the frame, or a motor's moment about its axle)."""
-    rows, elements, refs = [], [], []
-    for p in tuple(spec.parameters) + tuple(k.as_parameter() for k in spec.known):
-        els = parameter_elements(vehicle, bogie, p)
-        row = np.zeros(index.n)
-        for e in els:
-            fb, pf, ob, po = frame_side(e)
-            u = element_direction(e, p.direction)
-            g = module_lever(vehicle, bogie, spec, e, u)
-            row += g * relative_row(index, vehicle, ob, po, fb, pf, u)
-        rows.append(row)
-        elements.append(tuple(e.id for e in els))
-        refs.append(reference_value(vehicle, bogie, p, els))
-    body, w, inertia = output_weights(vehicle, bogie, spec)
-    out = np.zeros(index.n)
-    o = index.offset[body]
-    out[o:o + 6] = w
-    return np.array(rows), out, tuple(elements), np.array(refs), float(inertia)
 
 
 class _SignalFrontEnd:
@@ -152,7 +95,7 @@ class MonitoringCore:
     def _build(self, config, source: str, baseline: dict | None, fused: bool) -> None:
         """``baseline``: reference values {"<bogie>.<module>.<name>": value} replacing Table 1
         (default: read from ``reference.baseline_file`` when the config names one). ``fused``:
-        run channel blocks through the one-call kernel of :mod:`locomon_edge.core_kernel`
+        run channel blocks through the one-call kernel of :mod:`locomon_edge.core.fused_kernel`
         (channel source with plain RLS; tracking estimators always take the staged path);
         False keeps the staged reference path (the fused kernel's twin, same results)."""
         if source not in ("channels", "motions"):
@@ -164,7 +107,7 @@ class MonitoringCore:
         if baseline is None and getattr(config.reference, "baseline_path", None) is not None:
             import json
 
-            from .modules import baseline_from_document
+            from ..modules import baseline_from_document
 
             try:
                 baseline = baseline_from_document(json.loads(config.reference.baseline_path.read_text()))
@@ -219,7 +162,7 @@ class MonitoringCore:
         self.settle_ticks = int(round(settle_s * self.fs_hz))
         self.gap_ticks = int(round(sc.gap_settle_s * self.fs_hz))
         self.min_used_ticks = int(round(es.min_used_s * self.fs_hz))
-        noise = self._noise_model() if (source == "channels" and es.algorithm == "bias_compensated") else None
+        noise = noise_model(es, self.fs_hz, self.kin, self.front) if (source == "channels" and es.algorithm == "bias_compensated") else None
         self.fused = bool(fused) and source == "channels" and not es.tracking
         # the fused kernel updates every module's RLS in one array (each RLS a view into it)
         rls_offsets = []
@@ -298,6 +241,7 @@ class MonitoringCore:
                 cols = qs
                 need = [self.bogie_names.index(m.bogie)]
             self._needs[m.key] = (np.array(need, int), np.asarray(cols, int))
+        self._needs_view = MappingProxyType(self._needs)
         self._last = np.full(len(v.channels_all) if source == "channels" else n_q, np.nan)
         self._since_reset = 0
         self._since_bad = {m.key: 10**12 for m in self.modules}
@@ -309,190 +253,36 @@ class MonitoringCore:
         # well-formed but physically implausible frames are blanked like lost ones (README, robustness)
         self.plausibility = (FramePlausibility(v, self.fs_hz, getattr(config, "plausibility", None), self.kin)
                              if source == "channels" else None)
-        if self.fused:
-            self._build_fused(rls_offsets)
+        self._fused = (FusedStep(self, rls_offsets, last=self._last, known_flat=self._known_flat, rls_flat=self._rls_flat,
+                              comp_flat=self._comp_flat) if self.fused else None)
         # estimates() solves every plain estimator in one call (rls_solve_many); tracking ones per module
-        self._packed = self._build_packed(rls_offsets) if (self.modules and not es.tracking) else None
+        self._packed = (PackedEstimates(self.modules, rls_offsets, self._rls_flat, self.baseline, self.min_used_ticks)
+                        if (self.modules and not es.tracking) else None)
 
-    # ------------------------------------------------------------------------------------
-    def _build_fused(self, rls_offsets) -> None:
-        """Index and weight tables of :func:`~locomon_edge.core_kernel.core_block`, built once."""
-        kin, front = self.kin, self.front
-        n_q = len(self.quantity_names)
+    @property
+    def needs(self) -> Mapping[str, tuple[np.ndarray, np.ndarray]]:
+        """Per module key (:attr:`modules`' ``key``, "<bogie>.<module>"): (the buses it reads, as
+        indices into :attr:`bogie_names`; the columns it reads: channels of
+        ``Vehicle.channels_all``, or quantities for ``source="motions"``). A bridged frame or a
+        lost value gates exactly the modules that read it."""
+        return self._needs_view
 
-        def csr(c, cols):
-            return (np.ascontiguousarray(c.indptr, np.int64),
-                    np.ascontiguousarray(np.asarray(cols, np.int64)[c.indices], np.int64),
-                    np.ascontiguousarray(c.data, np.float64))
-
-        self._a_csr = csr(kin._Q, kin._Q.cols)
-        qslot = np.full(n_q, 2, np.int64)  # the one slot of the chain each quantity feeds
-        for m in self.modules:
-            qslot[m.q_cols] = m.slots
-            qslot[m.known_cols] = m.known_slots
-            qslot[m.q_out] = 2
-        self._qslot = qslot
-        # M acts on the chain's slot qslot[row] of each used channel: column = slot * n_used + channel
-        self._used_ch = np.ascontiguousarray(kin.used, np.int64)
-        m_ptr, m_col, m_dat = csr(kin._M, np.arange(kin.used.size))
-        rows = np.repeat(np.arange(n_q), np.diff(m_ptr))
-        self._m_csr = (m_ptr, np.ascontiguousarray(qslot[rows] * kin.used.size + m_col, np.int64), m_dat)
-        # N acts on the gravity chain's slot qslot[row] of each angle: column = slot * n_ang + angle
-        g_ptr, g_col, g_dat = csr(kin._N, kin._N.cols)
-        rows = np.repeat(np.arange(n_q), np.diff(g_ptr))
-        self._g_csr = (g_ptr, np.ascontiguousarray(qslot[rows] * kin._N.shape[1] + g_col, np.int64), g_dat)
-        chain = front.chain
-        self._zi = np.ascontiguousarray(chain._zi, np.float64)
-        g = front.gchain
-        if g is not None:
-            if not (np.array_equal(g.integ, chain.integ) and np.array_equal(g.hp, chain.hp)):
-                raise ValueError("fused core: the gravity chain must share the main chain's integrators")
-            self._gsos, self._gsos_state, self._gfo_state = g.sos, g.sos_state, g.fo_state
-        else:
-            self._gsos, self._gsos_state, self._gfo_state = np.zeros((0, 6)), np.zeros((0, 0, 2)), np.zeros((5, 0, 2))
-        n_mod = len(self.modules)
-        tab = np.zeros((n_mod, ck.T_N), np.int64)
-        par_q, par_scale, kn_q, col_idx = [], [], [], []
-        need_bus = np.zeros((n_mod, len(self.bogie_names)), bool)
-        for i, m in enumerate(self.modules):
-            need, cols = self._needs[m.key]
-            need_bus[i, need] = True
-            tab[i, ck.T_NP] = len(m.q_cols)
-            tab[i, ck.T_NK] = len(m.known_cols)
-            tab[i, ck.T_QOUT] = m.q_out
-            tab[i, ck.T_RLS_OFF] = rls_offsets[i]
-            tab[i, ck.T_PAR_OFF] = len(par_q)
-            tab[i, ck.T_KN_OFF] = len(kn_q)
-            tab[i, ck.T_ACC_OFF] = m.known_off
-            tab[i, ck.T_COL_OFF] = len(col_idx)
-            par_q.extend(int(q) for q in m.q_cols)
-            par_scale.extend(float(x) for x in m.scale)
-            kn_q.extend(int(q) for q in m.known_cols)
-            col_idx.extend(int(c) for c in cols)
-            tab[i, ck.T_COL_END] = len(col_idx)
-        self._tab = tab
-        self._need_bus = need_bus
-        self._col_idx = np.array(col_idx, np.int64)
-        self._par_q = np.array(par_q, np.int64)
-        self._par_scale = np.array(par_scale, np.float64)
-        self._kn_q = np.array(kn_q, np.int64)
-        self._inertia = np.array([m.inertia for m in self.modules], np.float64)
-        self._lam = np.array([m.rls.forgetting_factor for m in self.modules], np.float64)
-        comp_mod, comp_hoff, comp_q, comp_slot, comp_c = [], [], [], [], []
-        for m in self.modules:
-            if m.comp is None:
-                comp_mod.append(-1)
-                comp_hoff.append(0)
-                continue
-            q_bear, q_mz, cx, cy = m.comp
-            comp_mod.append(len(comp_q))
-            comp_hoff.append(m.comp_off)
-            comp_q.extend([int(q) for q in q_bear] + [int(q_mz)])
-            comp_slot.extend([int(k) for k in m.slots] + [2])
-            comp_c.extend([float(c) for c in cx] + [float(cy)])
-        self._comp_tabs = (np.array(comp_mod, np.int64), np.array(comp_hoff, np.int64), np.array(comp_q, np.int64),
-                           np.array(comp_slot, np.int64), np.array(comp_c, np.float64))
-        self._comp_k = np.array([0.5 * self.fs_hz, self.fs_hz * self.fs_hz])
-        self._ctr = np.zeros(ck.K_N, np.int64)
-        self._ctr[ck.K_SETTLE] = self.settle_ticks
-        self._ctr[ck.K_GAP] = self.gap_ticks
-        self._ctr[ck.K_SHORT_GAP] = self.short_gap_ticks
-        self._since_bad_a = np.full(n_mod, 10**12, np.int64)
-        self._gap_run_a = np.zeros(n_mod, np.int64)
-        self._used = np.zeros(n_mod, np.int64)
-        self._per_tick = int(sum(len(m.q_cols) + len(m.known_cols) + 2 for m in self.modules))
-        self._work = np.zeros(0)
-        self._cw = np.zeros(0)
-        self._work_ticks = 0
-        self._grow(256)
-
-    def _grow(self, n_ticks: int) -> None:
-        chain = self.front.chain
-        size = ck.workspace_len(n_ticks, len(self.quantity_names), self._a_csr[0].shape[0] - 1, len(self._last),
-                                chain.sos.shape[0], self._gsos.shape[0], self._per_tick, self._used_ch.size)
-        self._work = np.zeros(size)
-        self._cw = np.zeros(2 * n_ticks)
-        self._work_ticks = n_ticks
+    def channel_columns(self, module_key: str) -> np.ndarray:
+        """The columns module ``module_key`` reads (see :attr:`needs`)."""
+        return self._needs[module_key][1]
 
     def _fused_to_attrs(self) -> None:
-        """Counters of the fused kernel -> the attributes the staged path and checkpoints use."""
-        self._since_reset = int(self._ctr[ck.K_SINCE_RESET])
-        self._started = bool(self._ctr[ck.K_STARTED])
-        for i, m in enumerate(self.modules):
-            self._since_bad[m.key] = int(self._since_bad_a[i])
-            self._gap_run[m.key] = int(self._gap_run_a[i])
+        """Counters of the fused engine -> the attributes the staged path and checkpoints use."""
+        since_reset, started, since_bad, gap_run = self._fused.counters()
+        self._since_reset = since_reset
+        self._started = started
+        for m, s, g in zip(self.modules, since_bad, gap_run):
+            self._since_bad[m.key] = s
+            self._gap_run[m.key] = g
 
     def _attrs_to_fused(self) -> None:
-        self._ctr[ck.K_SINCE_RESET] = self._since_reset
-        self._ctr[ck.K_STARTED] = int(self._started)
-        for i, m in enumerate(self.modules):
-            self._since_bad_a[i] = self._since_bad[m.key]
-            self._gap_run_a[i] = self._gap_run[m.key]
-
-    def _run_fused(self, sample_index, values, valid, reset: bool) -> None:
-        n = values.shape[0]
-        if n == 0:
-            return
-        if n > self._work_ticks:
-            self._grow(max(n, 2 * self._work_ticks))
-        restart = bool(reset) or not self._ctr[ck.K_STARTED]
-        chain, g = self.front.chain, self.front.gchain
-        code = ck.core_block(
-            values, valid, restart, self._last, self._used_ch, *self._m_csr, *self._a_csr, *self._g_csr,
-            chain.sos, self._zi, chain.sos_state, chain.integ, chain.hp, chain.fo_state,
-            self._gsos, self._gsos_state, self._gfo_state,
-            self._ctr, self._since_bad_a, self._gap_run_a, self._need_bus, self._col_idx, self._tab,
-            self._par_q, self._par_scale, self._kn_q, self._inertia, self._lam,
-            self._known_flat, self._rls_flat, self._cw, self._work, self._used,
-            *self._comp_tabs, self._comp_flat, self._comp_k)
-        if code < 0:
-            raise RuntimeError(f"fused core kernel: an estimator refused the block (code {code})")
-        if restart:
-            chain.n_ticks = 0
-            if g is not None:
-                g.n_ticks = 0
-        chain.n_ticks += n
-        if g is not None:
-            g.n_ticks += n
-        for m, u in zip(self.modules, self._used.tolist()):
-            if u:
-                m.rls._p_valid = False
-                m.rls._theta_valid = False
-            m.frozen = u == 0
-        self.sample_index = int(sample_index[-1])
-        self.n_ticks += n
-
-    def _noise_model(self):
-        """Per-tick noise covariance of the scaled regressors and their cross-covariance with Y
-        for white channel noise (``sensor_noise_ug_per_sqrt_hz``) through kinematics + chain."""
-        es = self.config.estimator
-        sigma2 = (es.sensor_noise_ug_per_sqrt_hz * 1e-6 * 9.80665) ** 2 * self.fs_hz / 2.0
-        kin, front = self.kin, self.front
-        n_imp = None
-        hm = front.chain.impulse_response(n_imp)  # (3, n)
-        maps = [(kin.M, hm)]
-        if front.gchain is not None:
-            hg = front.gchain.impulse_response(hm.shape[1])
-            maps.append((-(kin.N @ kin.Q), hg))
-
-        def cov(i, ki, j, kj):
-            total = 0.0
-            for A, ha in maps:
-                for B, hb in maps:
-                    total += float(A[i] @ B[j]) * float(ha[ki] @ hb[kj])
-            return sigma2 * total
-
-        def build(m: ModuleRuntime):
-            n = len(m.q_cols)
-            sxx = np.zeros((n, n))
-            sxy = np.zeros(n)
-            for a in range(n):
-                for b in range(a, n):
-                    sxx[a, b] = sxx[b, a] = cov(m.q_cols[a], m.slots[a], m.q_cols[b], m.slots[b]) * m.scale[a] * m.scale[b]
-                sxy[a] = cov(m.q_cols[a], m.slots[a], m.q_out, 2) * m.scale[a] * m.inertia
-            return sxx, sxy
-
-        return build
+        self._fused.set_counters(self._since_reset, self._started, [self._since_bad[m.key] for m in self.modules],
+                                 [self._gap_run[m.key] for m in self.modules])
 
     def _fill(self, values: np.ndarray):
         """Forward-fill NaN per column (hold the last finite value); bad (n, n_cols) mask."""
@@ -652,7 +442,9 @@ class MonitoringCore:
             valid = np.ascontiguousarray(valid, np.bool_)
             if self.plausibility is not None:
                 values, valid = self.plausibility.check_arrays(values, valid, bool(block.reset))
-            self._run_fused(block.sample_index, values, valid, bool(block.reset))
+            self._fused.run(values, valid, bool(block.reset))
+            self.sample_index = int(block.sample_index[-1])
+            self.n_ticks += values.shape[0]
         else:
             if self.plausibility is not None:
                 checked = self.plausibility.check(TickBlock(block.sample_index, values, valid, block.status, block.reset))
@@ -706,7 +498,7 @@ class MonitoringCore:
                 th = th.copy()
                 if with_cov:
                     cov = cov.copy()
-                for k, (src, j, c_ref) in enumerate(self._known_sources(m)):
+                for k, (src, j, c_ref) in enumerate(known_sources(self.modules, m)):
                     if src is None:
                         c, var_c = c_ref, 0.0
                     else:
@@ -719,56 +511,18 @@ class MonitoringCore:
             out.append((th * m.scale, cov, P))
         return out
 
-    def _known_sources(self, m: ModuleRuntime):
-        """Per known term of m: (source module index or None, parameter index, reference value)."""
-        src = getattr(m, "_known_src", None)
-        if src is None:
-            src = []
-            for k, kt in enumerate(m.spec.known):
-                if kt.value == "reference":
-                    src.append((None, -1, float(m.known_ref[k])))
-                else:
-                    src_mod, src_par = kt.value.split(".")
-                    i = next(i for i, mm in enumerate(self.modules) if mm.bogie == m.bogie and mm.spec.name == src_mod)
-                    src.append((i, self.modules[i].spec.names.index(src_par), 0.0))
-            m._known_src = src
-        return src
-
-    def _estimate_layout(self, m: ModuleRuntime):
-        """Static per-module rows of :meth:`estimates` (built once): parameters, then combinations,
-        as (combination weights, per-row record templates {field: value} of the static fields)."""
-        lay = getattr(m, "_layout", None)
-        if lay is not None:
-            return lay
-        n = len(m.spec.parameters)
-        combos = m.ident.combinations
-        W = np.zeros((len(combos), n))
-        for i, c in enumerate(combos):
-            W[i] = c.weights
-        rows = [(p.name, p.quantity, m.elements[j], p.unit, bool(m.ident.identifiable[j]), float(m.reference[j]),
-                 f"{m.key}.{p.name}") for j, p in enumerate(m.spec.parameters)]
-        rows += [(c.name, c.quantity, tuple(dict.fromkeys(e for j in c.members for e in m.elements[j])),
-                  m.spec.parameters[c.members[0]].unit, bool(c.identifiable), float(c.weights @ m.reference),
-                  f"{m.key}.{c.name}") for c in combos]
-        get = self.baseline.get
-        templates = [dict(zip(_ESTIMATE_FIELDS, (m.bogie, m.spec.name, name, quantity, els, None, None, get(key, ref),
-                                                 unit, ident, None, None, None)))
-                     for name, quantity, els, unit, ident, ref, key in rows]
-        m._layout = (W, tuple(W), templates, [r[4] for r in rows])
-        return m._layout
-
     def estimate_keys(self) -> list[tuple[str, str, str]]:
         """(bogie, module, name) of every row of :meth:`estimates`, in its order (static)."""
         keys = []
         for m in self.modules:
-            keys.extend((t["bogie"], t["module"], t["name"]) for t in self._estimate_layout(m)[2])
+            keys.extend((t["bogie"], t["module"], t["name"]) for t in estimate_layout(m, self.baseline)[2])
         return keys
 
     def estimate_values(self) -> np.ndarray:
         """The ``estimate`` of every row of :meth:`estimates` (same order, same values to the bit)
         without the uncertainties and records: what a history of the estimates needs."""
         if self._packed is not None:
-            return self._estimate_values_packed()
+            return self._packed.values()
         return self._estimate_values_per_module()
 
     def _estimate_values_per_module(self) -> np.ndarray:
@@ -776,7 +530,7 @@ class MonitoringCore:
         parts = []
         for m, (theta, _, _) in zip(self.modules, self._solutions(with_cov=False)):
             parts.append(theta)
-            rows = self._estimate_layout(m)[1]
+            rows = estimate_layout(m, self.baseline)[1]
             if rows:
                 parts.append(np.array([float(w @ theta) for w in rows]))
         return np.concatenate(parts) if parts else np.zeros(0)
@@ -787,16 +541,16 @@ class MonitoringCore:
         Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
         solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
         used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. Plain estimators are
-        solved in one call (:meth:`_solve_packed`), the records built from flat lists; tracking
+        solved in one call (:class:`~locomon_edge.core.packed.PackedEstimates`), the records built from flat lists; tracking
         estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
         if self._packed is not None:
-            return self._estimates_packed()
+            return self._packed.records(self.sample_index)
         return self._estimates_per_module()
 
     def _estimates_per_module(self) -> list[ParameterEstimate]:
         """:meth:`estimates` module by module through the estimators' lazy properties: the
         parameters' rows elementwise over all modules at once, the combinations' quadratic forms
-        in one kernel call a module (:func:`~locomon_edge.core_kernel.combination_stats`)."""
+        in one kernel call a module (:func:`~locomon_edge.core.fused_kernel.combination_stats`)."""
         sols = self._solutions()
         si = self.sample_index
         mods = self.modules
@@ -811,7 +565,7 @@ class MonitoringCore:
         new = object.__new__
         a = 0
         for m, (theta, cov_n, P_n) in zip(mods, sols):
-            W, wrows, templates, idents = self._estimate_layout(m)
+            W, wrows, templates, idents = estimate_layout(m, self.baseline)
             n = theta.shape[0]
             vals, stds, ress = vl[a:a + n], stds_all[a:a + n], ress_all[a:a + n]
             if wrows:
@@ -838,177 +592,6 @@ class MonitoringCore:
                     e = ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": bool(used and ident and r < 0.5),
                                              "sample_index": si, "frozen": frozen})
                 out.append(e)
-        return out
-
-    # -- estimates of all plain estimators in one call -----------------------------------------
-    def _build_packed(self, rls_offsets) -> dict:
-        """Tables of :func:`~locomon_edge.estimation.rls.rls_solve_many` and of the records,
-        built once. Outputs: theta (module order, one flat vector), P / mid / cov (n x n each,
-        modules of one size next to each other so that each size's sandwich P mid P is one
-        stacked matrix product, which keeps the bits of the per-module ``P @ mid @ P``)."""
-        mods = self.modules
-        n_mod = len(mods)
-        sizes = [len(m.spec.parameters) for m in mods]
-        order = sorted(range(n_mod), key=lambda i: (sorted(dict.fromkeys(sizes)).index(sizes[i]), i))
-        mat_off = np.zeros(n_mod, np.int64)
-        groups = []
-        o = 0
-        for n in sorted(dict.fromkeys(sizes)):
-            members = [i for i in order if sizes[i] == n]
-            for i in members:
-                mat_off[i] = o + (members.index(i)) * n * n
-            groups.append((o, n, np.array(members, np.int64)))
-            o += len(members) * n * n
-        vec_off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        tab = np.zeros((n_mod, 5), np.int64)
-        tab[:, S_OFF] = rls_offsets
-        tab[:, S_N] = sizes
-        tab[:, S_VEC] = vec_off
-        tab[:, S_MAT] = mat_off
-        tab_values = tab.copy()
-        tab[:, S_WANT] = 2
-        tab_values[:, S_WANT] = [1 if m.spec.known else 0 for m in mods]
-        theta = np.zeros(int(sum(sizes)))
-        p_out, mid_out, cov_out = np.zeros(o), np.zeros(o), np.zeros(o)
-        pk = {"tab": tab, "tab_values": tab_values, "flags": np.zeros((n_mod, 3), np.int64),
-              "theta": theta, "p": p_out, "mid": mid_out, "cov": cov_out}
-        pk["groups"] = [(members, p_out[a:a + members.size * n * n].reshape(members.size, n, n),
-                         mid_out[a:a + members.size * n * n].reshape(members.size, n, n),
-                         cov_out[a:a + members.size * n * n].reshape(members.size, n, n)) for a, n, members in groups]
-        pk["diag"] = np.concatenate([mat_off[i] + np.arange(sizes[i]) * (sizes[i] + 1) for i in range(n_mod)])
-        sc = np.concatenate([m.scale for m in mods])
-        pk["sc"] = sc
-        pk["d0"] = (sc * np.concatenate([m.rls.p0 for m in mods])) * sc
-        # known terms (ck.known_correct): per term g = P r from the estimator's own P and known_acc
-        # row (the same product as the per-module path), the target and the source in the outputs
-        kg, kt, kf = [], [], []
-        for i, m in enumerate(mods):
-            for k, (src, j, c_ref) in enumerate(self._known_sources(m) if m.spec.known else ()):
-                kg.append((m.rls._P, m.known_acc[k], sizes[i]))
-                kt.append((vec_off[i], mat_off[i], sizes[i], -1 if src is None else vec_off[src] + j,
-                           0 if src is None else mat_off[src] + j * (sizes[src] + 1)))
-                kf.append((c_ref, 1.0 if src is None else mods[src].scale[j], 0.0, 0.0))
-        pk["known_g"] = kg
-        pk["known_kt"] = np.array(kt, np.int64).reshape(-1, 5)
-        pk["known_kf"] = np.array(kf, np.float64).reshape(-1, 4)
-        pk["known_G"] = np.zeros((len(kg), max(sizes)))
-        pk["rls"] = [m.rls for m in mods]
-        # rows: every module's parameters, then its combinations (estimate_keys order)
-        rows_per_mod, par_rows, combos, templates, idents = [], [], [], [], []
-        r = 0
-        for i, m in enumerate(mods):
-            W, wrows, tmpl, idn = self._estimate_layout(m)
-            n = sizes[i]
-            par_rows.extend(range(r, r + n))
-            if wrows:
-                combos.append((i, vec_off[i], n, W, wrows, r + n, r + n + len(wrows)))
-            rows_per_mod.append(len(tmpl))
-            templates.extend(tmpl)
-            idents.extend(idn)
-            r += len(tmpl)
-        pk["rows_per_mod"] = np.array(rows_per_mod, np.int64)
-        pk["rows_per_mod_list"] = rows_per_mod
-        pk["par_rows"] = np.array(par_rows, np.int64)
-        pk["combos"] = combos
-        pk["templates"] = templates
-        pk["ident_rows"] = np.array(idents, bool)
-        pk["row_buf"] = np.zeros((3, r))
-        pk["settled"] = np.zeros(r, bool)
-        # ck.estimate_rows tables
-        pk["comb_tab"] = np.array([(mat_off[i], n, a, lo, hi, 0) for i, a, n, _, _, lo, hi in combos],
-                                  np.int64).reshape(-1, 6)
-        w_off = 0
-        for k, (_, _, n, W, *_rest) in enumerate(combos):
-            pk["comb_tab"][k, ck.C_W] = w_off
-            w_off += W.size
-        pk["comb_w"] = np.concatenate([np.ascontiguousarray(c[3]).ravel() for c in combos]) if combos else np.zeros(0)
-        ends = np.cumsum(rows_per_mod)
-        pk["mod_tab"] = np.array([(o_ + CFG_LEN + N_USED, e - k, e)
-                                  for o_, e, k in zip(rls_offsets, ends, rows_per_mod)], np.int64).reshape(-1, 3)
-        return pk
-
-    def _solve_packed(self, with_cov: bool = True) -> None:
-        """Every estimator's solution into the packed outputs (see :meth:`_build_packed`), the
-        same bits as :meth:`_solutions`: the stale estimators solved in their state (the lazy
-        properties' kernels, flags kept in sync), each size's sandwich one stacked product, then
-        the known-term corrections theta' -= c P' r', cov' += var_c g g^T (sources read before any
-        correction, as the per-module path reads them)."""
-        pk = self._packed
-        flags = pk["flags"]
-        rlss = pk["rls"]
-        flags[:, :2] = list(map(_VALID_FLAGS, rlss))
-        n_white = rls_solve_many(self._rls_flat, pk["tab"] if with_cov else pk["tab_values"], flags, pk["theta"],
-                                 pk["p"], pk["mid"], pk["cov"])
-        for r, ok in zip(rlss, flags[:, F_P_OK].tolist()):
-            r._theta_valid = True
-            r._p_valid = ok == 1
-        if with_cov:
-            if n_white == 0:  # the usual case after the first batches
-                for _, Pg, Mg, Cg in pk["groups"]:
-                    np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
-            elif n_white < len(rlss):
-                white = flags[:, F_WHITE]
-                for members, Pg, Mg, Cg in pk["groups"]:
-                    keep = white[members] == 0
-                    if keep.all():
-                        np.matmul(np.matmul(Pg, Mg), Pg, out=Cg)
-                    elif keep.any():
-                        Cg[keep] = np.matmul(np.matmul(Pg, Mg), Pg)[keep]
-        if pk["known_g"]:
-            G = pk["known_G"]
-            for t, (P, acc, n) in enumerate(pk["known_g"]):
-                np.matmul(P, acc, out=G[t, :n])  # g = P r, the per-module path's product
-            ck.known_correct(pk["theta"], pk["cov"], pk["known_kt"], pk["known_kf"], G, with_cov)
-
-    def _estimate_values_packed(self) -> np.ndarray:
-        self._solve_packed(with_cov=False)
-        pk = self._packed
-        vals = pk["theta"] * pk["sc"]
-        if not pk["combos"]:
-            return vals
-        out = np.empty(pk["row_buf"].shape[1])
-        out[pk["par_rows"]] = vals
-        for _, a, n, _, wrows, lo, hi in pk["combos"]:
-            theta = vals[a:a + n]
-            out[lo:hi] = [float(w @ theta) for w in wrows]
-        return out
-
-    def _estimates_packed(self) -> list[ParameterEstimate]:
-        self._solve_packed()
-        pk = self._packed
-        vals = pk["theta"] * pk["sc"]
-        rows = pk["row_buf"]
-        v_rows = rows[0]
-        for _, a, n, _, wrows, lo, hi in pk["combos"]:
-            theta = vals[a:a + n]
-            v_rows[lo:hi] = [float(w @ theta) for w in wrows]  # as estimate_values
-        settled = pk["settled"]
-        ck.estimate_rows(vals, pk["cov"], pk["p"], pk["diag"], pk["sc"], pk["d0"], pk["par_rows"], pk["comb_tab"],
-                         pk["comb_w"], pk["mod_tab"], self._rls_flat, float(self.min_used_ticks), pk["ident_rows"],
-                         rows, settled)
-        frozen = []
-        for m, k in zip(self.modules, pk["rows_per_mod_list"]):
-            frozen += [bool(m.frozen)] * k
-        v_rows, s_rows, settled = v_rows.tolist(), rows[1].tolist(), settled.tolist()
-        si = self.sample_index
-        out = []
-        if _FAST_RECORDS:
-            new = object.__new__
-            append = out.append
-            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows, s_rows, settled, frozen):
-                e = new(ParameterEstimate)
-                d = e.__dict__
-                d.update(tmpl)
-                d["estimate"] = v
-                d["std"] = sd
-                d["settled"] = st
-                d["sample_index"] = si
-                d["frozen"] = fr
-                append(e)
-        else:
-            for tmpl, v, sd, st, fr in zip(pk["templates"], v_rows, s_rows, settled, frozen):
-                out.append(ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": st, "sample_index": si,
-                                                "frozen": fr}))
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:
@@ -1050,19 +633,19 @@ class MonitoringCore:
             nested["compliance"] = {m.key: m.comp_hist.copy() for m in self.modules if m.comp is not None}
         if self.plausibility is not None:
             nested["plausibility"] = self.plausibility.state_dict()
-        return _flatten(nested)
+        return flatten(nested)
 
     def load_state_dict(self, flat: dict) -> None:
-        d = _unflatten(flat)
+        d = unflatten(flat)
         meta = d["meta"]
         if str(meta["config_hash"]) != self.config.config_hash:
             raise ValueError(f"checkpoint was made with config {meta['config_hash']}, this core runs {self.config.config_hash}")
         if str(meta["source"]) != self.source or int(meta["version"]) != STATE_VERSION:
             raise ValueError(f"checkpoint was made by a different core (source {str(meta['source'])!r}, state version "
                              f"{int(meta['version'])}; this core: {self.source!r}, version {STATE_VERSION})")
-        self.front.load_state_dict(_restore(d["front"]))
+        self.front.load_state_dict(restore(d["front"]))
         for m in self.modules:
-            m.rls.load_state_dict(_restore(d["rls"][m.key]))
+            m.rls.load_state_dict(restore(d["rls"][m.key]))
             m.frozen = bool(int(d["frozen"][m.key]))
             acc = np.asarray(d["known"][m.key], float)
             if acc.shape != m.known_acc.shape:
@@ -1078,7 +661,7 @@ class MonitoringCore:
             self._since_bad[m.key] = int(d["since_bad"][m.key])
             self._gap_run[m.key] = int(d["gap_run"][m.key])
         if self.plausibility is not None:
-            self.plausibility.load_state_dict(_restore(d["plausibility"]))
+            self.plausibility.load_state_dict(restore(d["plausibility"]))
         self._since_reset = int(meta["since_reset"])
         self._started = bool(int(meta["started"]))
         self.sample_index = int(meta["sample_index"])
@@ -1086,42 +669,3 @@ class MonitoringCore:
         self._last[...] = np.asarray(meta["last"], float)
         if self.fused:
             self._attrs_to_fused()
-
-
-def _flatten(d: dict, prefix: str = "") -> dict[str, np.ndarray]:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}/{k}" if prefix else str(k)
-        if isinstance(v, dict):
-            out.update(_flatten(v, key))
-        else:
-            out[key] = np.array(v)
-    return out
-
-
-def _unflatten(flat: dict) -> dict:
-    root: dict = {}
-    for key, v in flat.items():
-        node = root
-        *parents, last = key.split("/")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[last] = v
-    return root
-
-
-def _restore(d: dict) -> dict:
-    """numpy 0-d arrays back to Python scalars, string arrays back to lists."""
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out[k] = _restore(v)
-            continue
-        a = np.asarray(v)
-        if a.dtype.kind in "US":
-            out[k] = [str(x) for x in a.ravel()] if a.ndim else str(a)
-        elif a.ndim == 0:
-            out[k] = a.item()
-        else:
-            out[k] = a
-    return out

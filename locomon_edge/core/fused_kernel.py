@@ -2,7 +2,7 @@
 
 ``MonitoringCore.step`` (channel source, plain RLS) spends its time in one call of
 :func:`core_block`, which does per tick exactly what the reference pipeline of
-:mod:`locomon_edge.core` does with one kernel call per stage:
+:mod:`locomon_edge.core.monitor` does with one kernel call per stage:
 
     hold:        f_c = s_c if finite, else the last held value (0 before any)        (NaN hold)
     chain:       slot_k(f_c) = T^(2-k) Hc^2 F [f_c] of every used channel c          (dsp.py)
@@ -35,8 +35,8 @@ import math
 import numpy as np
 from numba import njit
 
-from .dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
-from .estimation.rls import rls_update_slice
+from ..dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
+from ..estimation.rls import rls_update_slice
 
 # ctr layout (int64)
 K_SINCE_RESET, K_STARTED, K_SETTLE, K_GAP, K_SHORT_GAP, K_N = 0, 1, 2, 3, 4, 8
