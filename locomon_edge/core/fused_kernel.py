@@ -36,7 +36,7 @@ import numpy as np
 from numba import njit
 
 from ..dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
-from ..estimation.rls import rls_update_slice
+from ..estimation.rls_kernels import rls_update_slice
 
 # ctr layout (int64)
 K_SINCE_RESET, K_STARTED, K_SETTLE, K_GAP, K_SHORT_GAP, K_N = 0, 1, 2, 3, 4, 8

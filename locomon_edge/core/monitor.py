@@ -41,7 +41,8 @@ import numpy as np
 from .._blas import single_threaded_blas
 from ..daemon_settings import short_gap_s
 from ..dsp import MotionChain
-from ..estimation.rls import RecursiveLeastSquares, TrackingRLS, packed_layout
+from ..estimation.rls import RecursiveLeastSquares, packed_layout
+from ..estimation.tracking import TrackingRLS
 from ..identifiability import analyse_module
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
 from ..modules import bearing_compliance_terms

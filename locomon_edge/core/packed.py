@@ -1,5 +1,5 @@
 """Estimates of every plain estimator in one call: the tables of
-:func:`~locomon_edge.estimation.rls.rls_solve_many` and of the records, built once, and the
+:func:`~locomon_edge.estimation.rls_kernels.rls_solve_many` and of the records, built once, and the
 solve / values / records passes over them (the per-module path of
 :mod:`locomon_edge.core.monitor` is the twin: the same bits)."""
 
@@ -9,7 +9,7 @@ import operator
 
 import numpy as np
 
-from ..estimation.rls import CFG_LEN, F_P_OK, F_WHITE, N_USED, S_MAT, S_N, S_OFF, S_VEC, S_WANT, rls_solve_many
+from ..estimation.rls_kernels import CFG_LEN, F_P_OK, F_WHITE, N_USED, S_MAT, S_N, S_OFF, S_VEC, S_WANT, rls_solve_many
 from ..records import ParameterEstimate
 from . import fused_kernel as ck
 from .layout import estimate_layout, known_sources

@@ -5,6 +5,7 @@ optional bias compensation) and :class:`TrackingRLS` (a long-memory estimate tha
 change starting after hours in service, via a parallel short-memory estimate and a change test).
 """
 
-from .rls import RecursiveLeastSquares, TrackingRLS
+from .rls import RecursiveLeastSquares
+from .tracking import TrackingRLS
 
 __all__ = ["RecursiveLeastSquares", "TrackingRLS"]

@@ -7,6 +7,7 @@ from scipy.signal import lfilter
 
 from locomon_edge.estimation import rls as R
 from locomon_edge.estimation import RecursiveLeastSquares, TrackingRLS
+from tests.oracles.rls import rls_update_block_py
 
 
 def ar1(rng, shape, rho):
@@ -107,7 +108,7 @@ def test_kernel_equals_python_twin():
                   FILL=0.0, OM_NORM=0.0, E2_ACC=0.0, W_ACC=0.0, W2=0.0, N_BATCHES=0.0, ALPHA=0.0,
                   N_USED=0, PRIOR_W=1.0)
         cfg = est._cfg()
-        R.rls_update_block_py(X, Y, w, cfg, est.prior_info, est.prior_info * 1.0, sig, sxy, st)
+        rls_update_block_py(X, Y, w, cfg, est.prior_info, est.prior_info * 1.0, sig, sxy, st)
         assert np.allclose(est.theta, st["theta"], rtol=1e-10)
         assert np.allclose(np.triu(est.J), np.triu(st["J"]), rtol=1e-12)
         assert np.allclose(est.omega, st["omega"], rtol=1e-8, atol=1e-12)
@@ -343,7 +344,7 @@ def test_solve_many_equals_each_estimators_lazy_properties_to_the_bit():
             ea.update(X, Y)
             eb.update(X, Y)
         for want in (0, 1, 2):
-            flags = np.array([(e._theta_valid, e._p_valid, 7) for e in a], np.int64)
+            flags = np.array([(e.theta_valid, e.p_valid, 7) for e in a], np.int64)
             tab[:, S_WANT] = want
             theta, p, mid, cov = np.zeros(sum(sizes)), np.zeros(n_mat), np.zeros(n_mat), np.zeros(n_mat)
             n_white = rls_solve_many(flat, tab, flags, theta, p, mid, cov)
@@ -351,8 +352,7 @@ def test_solve_many_equals_each_estimators_lazy_properties_to_the_bit():
             assert flags[:, F_THETA_OK].all() and (flags[:, F_P_OK].all() or want == 0)
             for k, (ea, eb) in enumerate(zip(a, b)):
                 n, v, mo = sizes[k], tab[k, S_VEC], tab[k, S_MAT]
-                ea._theta_valid = True
-                ea._p_valid = bool(flags[k, F_P_OK])
+                ea.mark_solved(bool(flags[k, F_P_OK]))
                 assert theta[v:v + n].tobytes() == eb.theta.tobytes()
                 if want == 0:
                     continue
