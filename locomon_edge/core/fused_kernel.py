@@ -18,7 +18,7 @@ The chain is linear and time-invariant, so it runs on the channels and the kinem
 keeps the arithmetic (operation order) of its reference kernel, so the fused path equals the
 staged one to rounding (tested: tests/locomon_edge/test_core_kernel.py). The staged path
 (``MonitoringCore(..., fused=False)``) is this kernel's twin; each stage's own kernel has its
-plain-Python twin in its module. Filter states keep the layout of
+plain-Python reference (``tests/oracles/``). Filter states keep the layout of
 :class:`~locomon_edge.dsp.MotionChain`; inside the block they are transposed to (section, k,
 channel) and (value, channel) so that the chain (:func:`~locomon_edge.dsp.chain_tick`) vectorises
 across channels.
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 from ..dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
@@ -128,18 +127,6 @@ def known_accumulate(K, X, W, lam, k_used, acc):
             else:
                 for p in range(n_p):
                     acc[j, p] += xk * (X[t, p] * wt)
-
-
-def known_accumulate_py(K, X, W, lam, k_used, acc):
-    """Plain-Python twin of :func:`known_accumulate`."""
-    for t in range(K.shape[0]):
-        wt = float(W[t])
-        if wt == 0.0:
-            continue
-        for j in range(K.shape[1]):
-            for p in range(X.shape[1]):
-                prod = float(K[t, j]) * (float(X[t, p]) * wt)
-                acc[j, p] = (lam * acc[j, p] + prod) if lam < 1.0 else (acc[j, p] + prod)
 
 
 @njit(cache=True)
@@ -419,26 +406,6 @@ def combination_stats(W, cov_n, P_n, scale, d0, std_out, res_out):
         res_out[r] = math.sqrt(max(qp, 0.0) / den) if den > 0 else 1.0
 
 
-def combination_stats_py(W, cov_n, P_n, scale, d0, std_out, res_out):
-    """Plain-Python twin of :func:`combination_stats`."""
-    n = W.shape[1]
-    for r in range(W.shape[0]):
-        qc = qp = den = 0.0
-        for i in range(n):
-            wi = float(W[r, i])
-            si = float(scale[i])
-            ac = ap = 0.0
-            for j in range(n):
-                sj = float(scale[j])
-                ac += ((float(cov_n[i, j]) * si) * sj) * float(W[r, j])
-                ap += ((float(P_n[i, j]) * si) * sj) * float(W[r, j])
-            qc += wi * ac
-            qp += wi * ap
-            den += (wi * float(d0[i])) * wi
-        std_out[r] = math.sqrt(max(qc, 0.0))
-        res_out[r] = math.sqrt(max(qp, 0.0) / den) if den > 0 else 1.0
-
-
 # estimate_rows tables (int64): per module with combinations, per module
 C_MAT, C_N, C_VEC, C_LO, C_HI, C_W = range(6)
 E_USED, E_LO, E_HI = range(3)
@@ -462,7 +429,7 @@ def estimate_rows(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stat
     module comb[k] (rows C_LO..C_HI, weights comb_w[C_W:] row by row): std and res by
     :func:`combination_stats` (their estimates rows[0] are the caller's, w @ theta). A module
     (mods[m]: E_USED index of its used-tick count in stats_flat, rows E_LO..E_HI) is used when
-    that count >= min_used. Twin: :func:`estimate_rows_py`."""
+    that count >= min_used. Its numpy reference: ``estimate_rows_py`` in ``tests/oracles/core.py``."""
     for j in range(par_rows.shape[0]):
         r = par_rows[j]
         s = sc[j]
@@ -484,22 +451,6 @@ def estimate_rows(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stat
             settled[r] = used and ident[r] and rows[2, r] < 0.5
 
 
-def estimate_rows_py(vals, cov, P, diag, sc, d0, par_rows, comb, comb_w, mods, stats_flat, min_used, ident, rows,
-                     settled):
-    """Plain numpy twin of :func:`estimate_rows` (the per-module path's expressions)."""
-    rows[0, par_rows] = vals
-    rows[1, par_rows] = np.sqrt(np.maximum((cov[diag] * sc) * sc, 0.0))
-    rows[2, par_rows] = np.sqrt(np.maximum((P[diag] * sc) * sc, 0.0) / d0)
-    for k in range(comb.shape[0]):
-        mo, n, a, lo, hi, wo = (int(x) for x in comb[k])
-        combination_stats_py(comb_w[wo:wo + (hi - lo) * n].reshape(hi - lo, n), cov[mo:mo + n * n].reshape(n, n),
-                             P[mo:mo + n * n].reshape(n, n), sc[a:a + n], d0[a:a + n], rows[1, lo:hi], rows[2, lo:hi])
-    for m in range(mods.shape[0]):
-        used = bool(stats_flat[mods[m, E_USED]] >= min_used)
-        for r in range(int(mods[m, E_LO]), int(mods[m, E_HI])):
-            settled[r] = bool(used and ident[r] and rows[2, r] < 0.5)
-
-
 # known_correct table columns (int64, one row per known term)
 KT_VEC, KT_MAT, KT_N, KT_SRC, KT_SRC_DIAG = range(5)
 # known_correct float columns: reference value, source scale, then scratch (c, var_c)
@@ -517,7 +468,7 @@ def known_correct(theta, cov, kt, kf, G, with_cov):
         theta -= c g,    cov += var_c (g g^T)   (if with_cov)
 
     every c and var_c read before any correction (as the per-module path reads its sources).
-    Twin: :func:`known_correct_py`."""
+    Its numpy reference: ``known_correct_py`` in ``tests/oracles/core.py``."""
     for t in range(kt.shape[0]):
         src = kt[t, KT_SRC]
         if src < 0:
@@ -539,21 +490,3 @@ def known_correct(theta, cov, kt, kf, G, with_cov):
             for r in range(n):
                 for q in range(n):
                     cov[mo + r * n + q] += var_c * (G[t, r] * G[t, q])
-
-
-def known_correct_py(theta, cov, kt, kf, G, with_cov):
-    """numpy twin of :func:`known_correct` (the per-module path's expressions)."""
-    cs = []
-    for t in range(kt.shape[0]):
-        src = int(kt[t, KT_SRC])
-        if src < 0:
-            cs.append((float(kf[t, KF_REF]), 0.0))
-        else:
-            s = kf[t, KF_SCALE]
-            cs.append((float(theta[src] * s), float(cov[kt[t, KT_SRC_DIAG]] * s ** 2) if with_cov else 0.0))
-    for t, (c, var_c) in enumerate(cs):
-        v, mo, n = (int(x) for x in kt[t, :3])
-        g = G[t, :n]
-        theta[v:v + n] -= c * g
-        if with_cov:
-            cov[mo:mo + n * n] += (var_c * np.outer(g, g)).ravel()

@@ -156,7 +156,7 @@ def test_estimate_records_are_ordinary_frozen_records(cfg, channels):
 
 
 def test_combination_stats_equals_its_twin_and_the_quadratic_forms():
-    from locomon_edge.core.fused_kernel import combination_stats, combination_stats_py
+    from locomon_edge.core.fused_kernel import combination_stats
 
     rng = np.random.default_rng(3)
     n = 7
@@ -167,7 +167,7 @@ def test_combination_stats_equals_its_twin_and_the_quadratic_forms():
     W = rng.normal(size=(4, n))
     W[3] = 0.0  # den = 0: resolution 1
     outs = []
-    for f in (combination_stats, combination_stats_py):
+    for f in (combination_stats, combination_stats.py_func):
         sd, rs = np.empty(4), np.empty(4)
         f(W, cov_n, P_n, scale, d0, sd, rs)
         outs.append((sd, rs))
@@ -181,7 +181,7 @@ def test_combination_stats_equals_its_twin_and_the_quadratic_forms():
 
 @pytest.mark.parametrize("lam", [1.0, 0.999])
 def test_known_accumulate_equals_its_twin_and_the_discounted_sum(lam):
-    from locomon_edge.core.fused_kernel import known_accumulate, known_accumulate_py
+    from locomon_edge.core.fused_kernel import known_accumulate
 
     rng = np.random.default_rng(5)
     n, n_k, n_p = 40, 2, 3
@@ -190,7 +190,7 @@ def test_known_accumulate_equals_its_twin_and_the_discounted_sum(lam):
     used = int((W > 0).sum())
     acc0 = rng.normal(size=(n_k, n_p))
     outs = []
-    for f in (known_accumulate, known_accumulate_py):
+    for f in (known_accumulate, known_accumulate.py_func):
         acc = acc0.copy()
         f(K, X, W, lam, used, acc)
         outs.append(acc)
@@ -215,7 +215,8 @@ def test_an_old_checkpoint_is_refused_with_its_version():
 def test_estimate_rows_equals_its_numpy_twin_to_the_bit():
     """Rows of two modules (4 and 3 parameters, the first with two combinations) interleaved as
     estimates() orders them; negative and NaN diagonals, a zero prior diagonal, a module not used."""
-    from locomon_edge.core.fused_kernel import estimate_rows, estimate_rows_py
+    from locomon_edge.core.fused_kernel import estimate_rows
+    from tests.oracles.core import estimate_rows_py
 
     rng = np.random.default_rng(9)
     sizes = (4, 3)
@@ -255,7 +256,8 @@ def test_estimate_rows_equals_its_numpy_twin_to_the_bit():
 def test_known_correct_equals_its_numpy_twin_to_the_bit(with_cov):
     """Three terms: module 1 (n 3) has a reference term and one from module 0's parameter 1,
     module 0 (n 2) one from module 1's parameter 2, which must be read before module 1 is corrected."""
-    from locomon_edge.core.fused_kernel import known_correct, known_correct_py
+    from locomon_edge.core.fused_kernel import known_correct
+    from tests.oracles.core import known_correct_py
 
     rng = np.random.default_rng(4)
     theta = rng.normal(size=5)  # module 0: 0-1, module 1: 2-4
