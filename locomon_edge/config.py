@@ -8,9 +8,13 @@ problem (key path, bad value) is collected and all are raised together as one
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 from ._validate import Problems, Section
@@ -18,8 +22,8 @@ from .errors import ConfigError
 from .vehicle import Commissioning, Vehicle, apply_commissioning, check_vehicle, parse_commissioning, parse_vehicle
 from .daemon_settings import ShellSettings, parse_daemon_settings
 from .diagnosis.settings import DiagnosisSettings, parse_diagnosis
-from .modules import (EstimatorSettings, ModulesSettings, SignalChainSettings, parse_estimator, parse_modules,
-                      parse_signal_chain)
+from .modules import (EstimatorSettings, ModulesSettings, SignalChainSettings, baseline_from_document, parse_estimator,
+                      parse_modules, parse_signal_chain)
 from .plausibility import PlausibilitySettings, parse_plausibility
 
 SCHEMA_VERSION = 1
@@ -35,7 +39,12 @@ class CanSettings:
 
 @dataclass(frozen=True)
 class Reference:
+    """``reference.baseline_file`` (``baseline_path``) and what it holds (``baseline``): the
+    commissioning reference values {"<bogie>.<module>.<name>": value} that replace Table 1
+    (empty without a file; :func:`~locomon_edge.modules.baseline_from_document`)."""
+
     baseline_path: Path | None
+    baseline: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}), hash=False)
 
 
 @dataclass(frozen=True)
@@ -73,6 +82,7 @@ def _parse_can(sec: Section, base: Path) -> CanSettings:
 def _parse_reference(sec: Section, base: Path) -> Reference:
     raw = sec.raw("baseline_file", None)
     path = None
+    baseline: dict[str, float] = {}
     if raw is not None:
         if not isinstance(raw, str):
             sec.error("baseline_file", f"must be a path or null (got {raw!r})")
@@ -80,8 +90,13 @@ def _parse_reference(sec: Section, base: Path) -> Reference:
             path = base / raw
             if not path.is_file():
                 sec.error("baseline_file", f"file not found: {path}")
+            else:
+                try:
+                    baseline = baseline_from_document(json.loads(path.read_text(encoding="utf-8")))
+                except (OSError, ValueError, TypeError, AttributeError) as e:  # unreadable, not JSON, wrong shape
+                    sec.error("baseline_file", f"{path}: {e}")
     sec.reject_unknown()
-    return Reference(path)
+    return Reference(path, MappingProxyType(baseline))
 
 
 def _parse_commissioning(sec: Section, base: Path, vehicle: Vehicle, problems: Problems):
@@ -150,6 +165,8 @@ def parse_config(data: Any, path: Path) -> Config:
     shell = parse_daemon_settings(sections["daemon"], sections["zenoh"], sections["outbox"], base, problems)
     top.reject_unknown()
     problems.raise_if_any()
+    # the core reads only its own sections: the daemon's short-gap limit goes into the signal chain's
+    signal_chain = dataclasses.replace(signal_chain, short_gap_s=float(shell.daemon.short_gap_ms) / 1000.0)
     canon = repr(_canonical(data)) + (repr(_canonical(comm_data)) if comm_data is not None else "")
     digest = hashlib.sha256(canon.encode()).hexdigest()[:16]
     return Config(path, digest, vehicle, can, reference, sections, shell=shell, diagnosis=diagnosis,

@@ -59,7 +59,8 @@ class SignalChainSettings:
     ``gravity_correction`` removes g * tilt from horizontal channels (exactly, in the filtered
     domain, see :mod:`locomon_edge.kinematics`); ``settle_tol`` the impulse-response level below
     which the chain counts as settled after a (re)start; ``gap_settle_s`` ticks gated out after a
-    bridged/invalid tick."""
+    bridged/invalid tick; ``short_gap_s`` the longest lost/invalid stretch that is gated by itself,
+    without ``gap_settle_s`` after it (the daemon's ``daemon.short_gap_ms``, set by config.py)."""
 
     band_hz: tuple[float, float] = (0.4, 25.0)
     highpass_order: int = 3
@@ -69,6 +70,7 @@ class SignalChainSettings:
     gravity_correction: bool = True
     settle_tol: float = 0.01
     gap_settle_s: float = 0.5
+    short_gap_s: float = 0.003  # daemon_settings.SHORT_GAP_MS
 
 
 @dataclass(frozen=True)

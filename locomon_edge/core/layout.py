@@ -18,6 +18,12 @@ from ..modules import ModuleSpec, element_direction, frame_side, module_lever, o
 from ..records import ParameterEstimate
 
 ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(ParameterEstimate))
+# estimates() builds one record per row on every call, and a frozen dataclass's __init__ sets each
+# field through object.__setattr__, which costs more than the rest of the call. A record without
+# __slots__ and __post_init__ is equally made by filling the __dict__ of object.__new__(cls), as
+# copy and pickle do (tested equal to the constructor's); the core builds its records that way.
+if hasattr(ParameterEstimate, "__slots__") or hasattr(ParameterEstimate, "__post_init__"):
+    raise TypeError("ParameterEstimate has __slots__ or __post_init__: the core's records must go through its constructor")
 
 
 @dataclass

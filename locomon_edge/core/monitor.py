@@ -39,7 +39,6 @@ from types import MappingProxyType
 import numpy as np
 
 from .._blas import single_threaded_blas
-from ..daemon_settings import short_gap_s
 from ..dsp import MotionChain
 from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
@@ -52,7 +51,7 @@ from ..ticks import TickBlock
 from . import fused_kernel as ck
 from .fused import FusedStep
 from .layout import ModuleRuntime, estimate_layout, known_sources, module_functionals, noise_model
-from .packed import _FAST_RECORDS, PackedEstimates
+from .packed import PackedEstimates
 from .state import flatten, restore, unflatten
 
 STATE_VERSION = 2  # 2: the motion chain runs on the used channels (its states are per channel)
@@ -95,7 +94,7 @@ class MonitoringCore:
 
     def _build(self, config, source: str, baseline: dict | None, fused: bool) -> None:
         """``baseline``: reference values {"<bogie>.<module>.<name>": value} replacing Table 1
-        (default: read from ``reference.baseline_file`` when the config names one). ``fused``:
+        (default: the config's ``reference.baseline``, read from ``reference.baseline_file``). ``fused``:
         run channel blocks through the one-call kernel of :mod:`locomon_edge.core.fused_kernel`
         (channel source with plain RLS; tracking estimators always take the staged path);
         False keeps the staged reference path (the fused kernel's twin, same results)."""
@@ -105,16 +104,7 @@ class MonitoringCore:
             raise ValueError("config has no parsed modules section")
         self.config = config
         self.source = source
-        if baseline is None and getattr(config.reference, "baseline_path", None) is not None:
-            import json
-
-            from ..modules import baseline_from_document
-
-            try:
-                baseline = baseline_from_document(json.loads(config.reference.baseline_path.read_text()))
-            except (OSError, ValueError) as e:
-                raise ValueError(f"reference.baseline_file {config.reference.baseline_path}: {e}") from e
-        self.baseline = dict(baseline or {})
+        self.baseline = dict(config.reference.baseline if baseline is None else baseline)
         v = config.vehicle
         self.vehicle = v
         sc, es = config.signal_chain, config.estimator
@@ -247,7 +237,7 @@ class MonitoringCore:
         self._since_reset = 0
         self._since_bad = {m.key: 10**12 for m in self.modules}
         self._gap_run = {m.key: 0 for m in self.modules}  # invalid ticks in a row at the end of the last block
-        self.short_gap_ticks = int(round(short_gap_s(config) * self.fs_hz))  # daemon.short_gap_ms
+        self.short_gap_ticks = int(round(sc.short_gap_s * self.fs_hz))  # daemon.short_gap_ms, via config.py
         self._started = False
         self.sample_index = -1
         self.n_ticks = 0
@@ -328,7 +318,7 @@ class MonitoringCore:
             ok = np.all(valid[:, need], axis=1)
             if cols.size:
                 ok &= ~np.any(bad[:, cols], axis=1)
-            # robustness fix: only a gap longer than daemon.short_gap_ms restarts the gap_settle_s count (a lone
+            # only a gap longer than daemon.short_gap_ms restarts the gap_settle_s count (a lone
             # lost frame is gated itself; 1 % random loss would otherwise gate nearly every tick)
             gap = self._gap_run.get(m.key, 0)
             if gap == 0 and ok.all():
@@ -580,18 +570,14 @@ class MonitoringCore:
             used = m.rls.n_updates >= self.min_used_ticks
             frozen = bool(m.frozen)
             for tmpl, ident, v, sd, r in zip(templates, idents, vals, stds, ress):
-                if _FAST_RECORDS:
-                    e = new(ParameterEstimate)
-                    d = e.__dict__
-                    d.update(tmpl)
-                    d["estimate"] = v
-                    d["std"] = sd
-                    d["settled"] = bool(used and ident and r < 0.5)
-                    d["sample_index"] = si
-                    d["frozen"] = frozen
-                else:
-                    e = ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": bool(used and ident and r < 0.5),
-                                             "sample_index": si, "frozen": frozen})
+                e = new(ParameterEstimate)  # filled field by field (see layout.ESTIMATE_FIELDS)
+                d = e.__dict__
+                d.update(tmpl)
+                d["estimate"] = v
+                d["std"] = sd
+                d["settled"] = bool(used and ident and r < 0.5)
+                d["sample_index"] = si
+                d["frozen"] = frozen
                 out.append(e)
         return out
 

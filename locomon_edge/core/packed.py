@@ -15,10 +15,6 @@ from . import fused_kernel as ck
 from .layout import estimate_layout, known_sources
 
 _VALID_FLAGS = operator.attrgetter("theta_valid", "p_valid")  # an estimator's lazy-solve flags
-# estimates() builds ~90 records a call; a frozen dataclass's __init__ sets each field through
-# object.__setattr__ (~1.7 us a record). A plain record (no __slots__, no __post_init__) is
-# equally made by filling its __dict__, as copy and pickle do (tested equal to the constructor's).
-_FAST_RECORDS = not hasattr(ParameterEstimate, "__slots__") and not hasattr(ParameterEstimate, "__post_init__")
 
 
 class PackedEstimates:
@@ -180,21 +176,16 @@ class PackedEstimates:
         v_rows, s_rows, settled = v_rows.tolist(), rows[1].tolist(), settled.tolist()
         si = sample_index
         out = []
-        if _FAST_RECORDS:
-            new = object.__new__
-            append = out.append
-            for tmpl, v, sd, st, fr in zip(self.templates, v_rows, s_rows, settled, frozen):
-                e = new(ParameterEstimate)
-                d = e.__dict__
-                d.update(tmpl)
-                d["estimate"] = v
-                d["std"] = sd
-                d["settled"] = st
-                d["sample_index"] = si
-                d["frozen"] = fr
-                append(e)
-        else:
-            for tmpl, v, sd, st, fr in zip(self.templates, v_rows, s_rows, settled, frozen):
-                out.append(ParameterEstimate(**{**tmpl, "estimate": v, "std": sd, "settled": st, "sample_index": si,
-                                                "frozen": fr}))
+        new = object.__new__  # records filled field by field (see layout.ESTIMATE_FIELDS)
+        append = out.append
+        for tmpl, v, sd, st, fr in zip(self.templates, v_rows, s_rows, settled, frozen):
+            e = new(ParameterEstimate)
+            d = e.__dict__
+            d.update(tmpl)
+            d["estimate"] = v
+            d["std"] = sd
+            d["settled"] = st
+            d["sample_index"] = si
+            d["frozen"] = fr
+            append(e)
         return out
