@@ -11,10 +11,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
 from ._validate import Problems, Section
@@ -44,7 +42,7 @@ class Reference:
     (empty without a file; :func:`~locomon_edge.modules.baseline_from_document`)."""
 
     baseline_path: Path | None
-    baseline: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}), hash=False)
+    baseline: dict[str, float] = field(default_factory=dict, hash=False)
 
 
 @dataclass(frozen=True)
@@ -96,7 +94,7 @@ def _parse_reference(sec: Section, base: Path) -> Reference:
                 except (OSError, ValueError, TypeError, AttributeError) as e:  # unreadable, not JSON, wrong shape
                     sec.error("baseline_file", f"{path}: {e}")
     sec.reject_unknown()
-    return Reference(path, MappingProxyType(baseline))
+    return Reference(path, baseline)
 
 
 def _parse_commissioning(sec: Section, base: Path, vehicle: Vehicle, problems: Problems):

@@ -90,7 +90,7 @@ class EstimatorSettings:
     min_used_s: float = 5.0  # an estimate counts as settled after this much used data
     sensor_noise_ug_per_sqrt_hz: float = 100.0
     bc_min_pivot_ratio: float = 0.1
-    # following a change that starts after hours in service (estimation.rls.TrackingRLS): a parallel
+    # following a change that starts after hours in service (estimation.tracking.TrackingRLS): a parallel
     # short-memory estimate and a change test that restarts the published one
     tracking: bool = False
     tracking_short_memory_s: float = 10.0

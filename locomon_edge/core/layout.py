@@ -1,6 +1,7 @@
 """What the core knows of each module of each bogie: its columns in the quantity vector, its
 references and estimator (:class:`ModuleRuntime`), the rows over the body DOFs it reads
-(:func:`module_functionals`), the static rows of its estimates (:func:`estimate_layout`), where
+(:func:`module_functionals`, :func:`module_quantities`), the buses and channels it depends on
+(:func:`module_needs`), the static rows of its estimates (:func:`estimate_layout`), where
 its known terms come from (:func:`known_sources`) and the channel-noise model of bias
 compensation (:func:`noise_model`)."""
 
@@ -14,7 +15,8 @@ import numpy as np
 from ..estimation.rls import RecursiveLeastSquares
 from ..identifiability import ModuleIdentifiability
 from ..kinematics import DofIndex, relative_row
-from ..modules import ModuleSpec, element_direction, frame_side, module_lever, output_weights, parameter_elements, reference_value
+from ..modules import (ModuleSpec, bearing_compliance_terms, element_direction, frame_side, module_lever, output_weights,
+                       parameter_elements, reference_value)
 from ..records import ParameterEstimate
 
 ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(ParameterEstimate))
@@ -82,6 +84,64 @@ def module_functionals(vehicle, index: DofIndex, bogie: str, spec: ModuleSpec):
     o = index.offset[body]
     out[o:o + 6] = w
     return np.array(rows), out, tuple(elements), np.array(refs), float(inertia)
+
+
+def module_quantities(vehicle, index: DofIndex, modules_settings, source: str):
+    """The quantity vector of every enabled module of every bogie: (functionals (n_q, n_dof), the
+    quantities' names, per module (bogie, spec, first quantity, elements, references, inertia,
+    bearing-compliance terms or None)). A module's quantities are its parameters' columns, its
+    known terms' columns and its output; a module with bearing compliance (channel source only)
+    adds each parameter's row again (its second derivative, slot 2) and the motor's vertical
+    acceleration at its cg."""
+    rows, names, pending = [], [], []
+    for bg in vehicle.bogies:
+        for spec in modules_settings.modules:
+            if not spec.enabled:
+                continue
+            C, out, elements, refs, inertia = module_functionals(vehicle, index, bg.name, spec)
+            base = len(rows)
+            rows.extend(C)
+            rows.append(out)
+            names.extend(f"{bg.name}.{spec.name}.{p.name}" for p in spec.parameters)
+            names.extend(f"{bg.name}.{spec.name}.known.{k.name}" for k in spec.known)
+            names.append(f"{bg.name}.{spec.name}.output")
+            comp = None
+            if spec.bearing_compliance and source == "channels":
+                motor, c_axle, kb, mass, levers = bearing_compliance_terms(vehicle, bg.name, spec)
+                q_bear = np.arange(len(rows), len(rows) + len(spec.parameters))
+                rows.extend(C[:len(spec.parameters)])
+                names.extend(f"{bg.name}.{spec.name}.bearing.{p.name}" for p in spec.parameters)
+                mz = np.zeros(index.n)
+                mz[index.offset[motor] + 2] = 1.0
+                rows.append(mz)
+                names.append(f"{bg.name}.{spec.name}.bearing.motor_z")
+                comp = (q_bear, len(rows) - 1, np.array([c_axle / (kb * g) for g in levers]), -c_axle * mass / kb)
+            pending.append((bg.name, spec, base, elements, refs, inertia, comp))
+    return np.array(rows), tuple(names), pending
+
+
+def module_needs(modules: list[ModuleRuntime], vehicle, bogie_names: tuple[str, ...], kin, front) -> dict:
+    """Which buses and columns each module reads (the carbody is seen from both buses), so that
+    a bridged frame or a lost channel gates exactly the modules that depend on it: per module
+    key (bus indices into ``bogie_names``, channel columns of ``vehicle.channels_all``). Without
+    kinematics (``kin`` None: the truth source) the columns are the module's quantities and the
+    bus its own bogie's."""
+    needs = {}
+    for m in modules:
+        qs = np.concatenate([m.q_cols, m.known_cols, [m.q_out]]
+                            + ([m.comp[0], [m.comp[1]]] if m.comp is not None else [])).astype(int)
+        if kin is not None:
+            dep = np.abs(kin.M[qs]).sum(axis=0)
+            if front.gravity:
+                dep = dep + np.abs(kin.N[qs] @ kin.Q).sum(axis=0)
+            used = dep > 1e-9 * max(dep.max(), 1e-300)  # pinv leaves 1e-17 dust
+            cols = kin.used[used]
+            need = sorted({bogie_names.index(vehicle.channels_all[c].bogie) for c in cols})
+        else:
+            cols = qs
+            need = [bogie_names.index(m.bogie)]
+        needs[m.key] = (np.array(need, int), np.asarray(cols, int))
+    return needs
 
 
 def known_sources(modules: list[ModuleRuntime], m: ModuleRuntime) -> list:

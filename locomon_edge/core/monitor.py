@@ -44,13 +44,12 @@ from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
 from ..identifiability import analyse_module
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
-from ..modules import bearing_compliance_terms
 from ..plausibility import FramePlausibility
 from ..records import ParameterEstimate
 from ..ticks import TickBlock
 from . import fused_kernel as ck
 from .fused import FusedStep
-from .layout import ModuleRuntime, estimate_layout, known_sources, module_functionals, noise_model
+from .layout import ModuleRuntime, estimate_layout, known_sources, module_needs, module_quantities, noise_model
 from .packed import PackedEstimates
 from .state import flatten, restore, unflatten
 
@@ -110,35 +109,9 @@ class MonitoringCore:
         sc, es = config.signal_chain, config.estimator
         self.fs_hz = float(config.can.sample_rate_hz)
         self.index = DofIndex(v)
-        rows, names, self.modules = [], [], []
-        pending = []
-        for bg in v.bogies:
-            for spec in config.modules.modules:
-                if not spec.enabled:
-                    continue
-                C, out, elements, refs, inertia = module_functionals(v, self.index, bg.name, spec)
-                base = len(rows)
-                rows.extend(C)
-                rows.append(out)
-                names.extend(f"{bg.name}.{spec.name}.{p.name}" for p in spec.parameters)
-                names.extend(f"{bg.name}.{spec.name}.known.{k.name}" for k in spec.known)
-                names.append(f"{bg.name}.{spec.name}.output")
-                comp = None
-                if spec.bearing_compliance and source == "channels":
-                    # extra rows (only for such modules): each parameter's row again (its second
-                    # derivative, slot 2) and the motor's vertical acceleration at its cg
-                    motor, c_axle, kb, mass, levers = bearing_compliance_terms(v, bg.name, spec)
-                    q_bear = np.arange(len(rows), len(rows) + len(spec.parameters))
-                    rows.extend(C[:len(spec.parameters)])
-                    names.extend(f"{bg.name}.{spec.name}.bearing.{p.name}" for p in spec.parameters)
-                    mz = np.zeros(self.index.n)
-                    mz[self.index.offset[motor] + 2] = 1.0
-                    rows.append(mz)
-                    names.append(f"{bg.name}.{spec.name}.bearing.motor_z")
-                    comp = (q_bear, len(rows) - 1, np.array([c_axle / (kb * g) for g in levers]), -c_axle * mass / kb)
-                pending.append((bg.name, spec, base, elements, refs, inertia, comp))
-        self.functionals = np.array(rows)
-        self.quantity_names = tuple(names)
+        self.modules = []
+        self.functionals, self.quantity_names, pending = module_quantities(v, self.index, config.modules, source)
+        names = self.quantity_names
         n_q = len(names)
         if source == "channels":
             self.kin = Kinematics(v, self.functionals, names)
@@ -214,25 +187,8 @@ class MonitoringCore:
                 rls.set_noise_covariance(sxx, sxy)
             m.ident = ident
             self.modules.append(m)
-        # which buses and channels each module reads (the carbody is seen from both buses): a
-        # bridged frame or a lost channel gates exactly the modules that depend on it
         self.bogie_names = tuple(bg.name for bg in v.bogies)
-        self._needs = {}
-        for m in self.modules:
-            qs = np.concatenate([m.q_cols, m.known_cols, [m.q_out]]
-                                + ([m.comp[0], [m.comp[1]]] if m.comp is not None else [])).astype(int)
-            if self.kin is not None:
-                dep = np.abs(self.kin.M[qs]).sum(axis=0)
-                if self.front.gravity:
-                    dep = dep + np.abs(self.kin.N[qs] @ self.kin.Q).sum(axis=0)
-                used = dep > 1e-9 * max(dep.max(), 1e-300)  # pinv leaves 1e-17 dust
-                cols = self.kin.used[used]
-                need = sorted({self.bogie_names.index(v.channels_all[c].bogie) for c in cols})
-            else:
-                cols = qs
-                need = [self.bogie_names.index(m.bogie)]
-            self._needs[m.key] = (np.array(need, int), np.asarray(cols, int))
-        self._needs_view = MappingProxyType(self._needs)
+        self._needs = module_needs(self.modules, v, self.bogie_names, self.kin, self.front)
         self._last = np.full(len(v.channels_all) if source == "channels" else n_q, np.nan)
         self._since_reset = 0
         self._since_bad = {m.key: 10**12 for m in self.modules}
@@ -244,8 +200,8 @@ class MonitoringCore:
         # well-formed but physically implausible frames are blanked like lost ones (README, robustness)
         self.plausibility = (FramePlausibility(v, self.fs_hz, getattr(config, "plausibility", None), self.kin)
                              if source == "channels" else None)
-        self._fused = (FusedStep(self, rls_offsets, last=self._last, known_flat=self._known_flat, rls_flat=self._rls_flat,
-                              comp_flat=self._comp_flat) if self.fused else None)
+        self._fused_step = (FusedStep(self, rls_offsets, last=self._last, known_flat=self._known_flat,
+                                      rls_flat=self._rls_flat, comp_flat=self._comp_flat) if self.fused else None)
         # estimates() solves every plain estimator in one call (rls_solve_many); tracking ones per module
         self._packed = (PackedEstimates(self.modules, rls_offsets, self._rls_flat, self.baseline, self.min_used_ticks)
                         if (self.modules and not es.tracking) else None)
@@ -256,7 +212,7 @@ class MonitoringCore:
         indices into :attr:`bogie_names`; the columns it reads: channels of
         ``Vehicle.channels_all``, or quantities for ``source="motions"``). A bridged frame or a
         lost value gates exactly the modules that read it."""
-        return self._needs_view
+        return MappingProxyType(self._needs)  # read-only (a view made per call: the core stays deep-copyable)
 
     def channel_columns(self, module_key: str) -> np.ndarray:
         """The columns module ``module_key`` reads (see :attr:`needs`)."""
@@ -264,7 +220,7 @@ class MonitoringCore:
 
     def _fused_to_attrs(self) -> None:
         """Counters of the fused engine -> the attributes the staged path and checkpoints use."""
-        since_reset, started, since_bad, gap_run = self._fused.counters()
+        since_reset, started, since_bad, gap_run = self._fused_step.counters()
         self._since_reset = since_reset
         self._started = started
         for m, s, g in zip(self.modules, since_bad, gap_run):
@@ -272,7 +228,7 @@ class MonitoringCore:
             self._gap_run[m.key] = g
 
     def _attrs_to_fused(self) -> None:
-        self._fused.set_counters(self._since_reset, self._started, [self._since_bad[m.key] for m in self.modules],
+        self._fused_step.set_counters(self._since_reset, self._started, [self._since_bad[m.key] for m in self.modules],
                                  [self._gap_run[m.key] for m in self.modules])
 
     def _fill(self, values: np.ndarray):
@@ -433,7 +389,7 @@ class MonitoringCore:
             valid = np.ascontiguousarray(valid, np.bool_)
             if self.plausibility is not None:
                 values, valid = self.plausibility.check_arrays(values, valid, bool(block.reset))
-            self._fused.run(values, valid, bool(block.reset))
+            self._fused_step.run(values, valid, bool(block.reset))
             self.sample_index = int(block.sample_index[-1])
             self.n_ticks += values.shape[0]
         else:
