@@ -286,7 +286,7 @@ class Kinematics:
 
     @property
     def M_sparse(self) -> Csr:
-        """:attr:`M` in sparse rows over the used channels (as :meth:`quantities` applies it)."""
+        """:attr:`M` in sparse rows over the used channels (as :meth:`accelerations` applies it)."""
         return self._M
 
     @property
