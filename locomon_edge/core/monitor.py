@@ -1,0 +1,614 @@
+"""The monitoring core: tick blocks in, parameter estimates out. The daemon and ``analyze`` both
+call exactly this, so live and offline cannot disagree.
+
+    core = MonitoringCore(config)
+    core.step(block)             # TickBlock: (n_ticks, n_channels_all) in SI, valid flags, reset
+    core.estimates()             # list[ParameterEstimate]: every parameter and combination
+    core.estimate_values()       # their estimates only (ndarray, same order and bits; cheap)
+    core.estimate_keys()         # (bogie, module, name) of each row
+    core.state_dict()            # flat {str: numpy array}: np.savez-able checkpoint
+    core.load_state_dict(d)      # restore (same config hash, else ValueError)
+    core.reset(bogie=None, module=None)   # restart estimators (after a replacement)
+
+Per block: channels -> (NaN hold) -> common motion chain on the used channels -> kinematics
+(q = C H^+ s of each slot; the chain is LTI, so slot_k(q) = M slot_k(s)) (+ exact gravity
+correction) -> per bogie and module the paper's regression Y = X theta (columns from
+:mod:`locomon_edge.modules`) -> RLS (:mod:`locomon_edge.estimation.rls`) with tick weights 0
+for bridged/invalid ticks, for the chain's settling time after a (re)start and for
+``gap_settle_s`` after an invalid tick.
+
+Parameters are estimated relative to their reference (column j scaled by theta_ref_j), which
+keeps the RLS well conditioned across 1e4 N s/m dampers and 3e7 N/m bushings.
+
+The channel path runs as one jitted call per block (:class:`~locomon_edge.core.fused.FusedStep`: every RLS
+is a view into one packed array); ``fused=False`` keeps the staged form above, stage by stage,
+as its twin (same state layout, so checkpoints move between the two). Frame plausibility
+(:mod:`locomon_edge.plausibility`, ``core.plausibility.counts``: implausible frames by reason)
+runs first.
+
+``source="motions"`` drives the same modules from true relative motions instead of channels
+(the simulator's ground truth, :meth:`step_motions`): the sensor chain's error separates from
+the model's own error, because both paths see the same filter H.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from types import MappingProxyType
+
+import numpy as np
+
+from .._blas import single_threaded_blas
+from ..dsp import MotionChain
+from ..estimation.rls import RecursiveLeastSquares, packed_layout
+from ..estimation.tracking import TrackingRLS
+from ..identifiability import analyse_module
+from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
+from ..plausibility import FramePlausibility
+from ..records import ParameterEstimate
+from ..ticks import TickBlock
+from . import fused_kernel as ck
+from .fused import FusedStep
+from .layout import ModuleRuntime, estimate_layout, known_sources, module_needs, module_quantities, noise_model
+from .packed import PackedEstimates
+from .state import flatten, restore, unflatten
+
+STATE_VERSION = 2  # 2: the motion chain runs on the used channels (its states are per channel)
+
+
+class _SignalFrontEnd:
+    """Front end for true motions: each quantity arrives as the signal its column needs
+    (displacement, velocity, acceleration) and gets slot 2 of the same chain, i.e. the common
+    filter H (derivative form: H of its derivative)."""
+
+    def __init__(self, n_q, fs_hz, sc):
+        sos = bandpass_sos(sc.band_hz, sc.highpass_order, sc.lowpass_order, fs_hz)
+        self.chain = MotionChain(n_q, fs_hz, sc.band_hz, max(sc.highpass_order, sc.lowpass_order),
+                                 sc.leak_corner_hz, sc.derivative_form, sos=sos)
+        self.gravity = False
+
+    def settling_time_s(self, tol):
+        return self.chain.settling_time_s(tol)
+
+    def reset(self, first=None):
+        self.chain.reset(None if first is None else np.asarray(first, float))
+
+    def process(self, signals):
+        _, _, s2 = self.chain.process(np.ascontiguousarray(signals))
+        return s2, s2, s2
+
+    def state_dict(self):
+        return {"chain": self.chain.state_dict()}
+
+    def load_state_dict(self, d):
+        self.chain.load_state_dict(d["chain"])
+
+
+class MonitoringCore:
+    """See the module docstring. ``source``: ``"channels"`` (sensors) or ``"motions"`` (truth)."""
+
+    def __init__(self, config, source: str = "channels", baseline: dict | None = None, fused: bool = True):
+        with single_threaded_blas():  # the geometry's matrices must not depend on BLAS's thread split
+            self._build(config, source, baseline, fused)
+
+    def _build(self, config, source: str, baseline: dict | None, fused: bool) -> None:
+        """``baseline``: reference values {"<bogie>.<module>.<name>": value} replacing Table 1
+        (default: the config's ``reference.baseline``, read from ``reference.baseline_file``). ``fused``:
+        run channel blocks through the one-call kernel of :mod:`locomon_edge.core.fused_kernel`
+        (channel source with plain RLS; tracking estimators always take the staged path);
+        False keeps the staged reference path (the fused kernel's twin, same results)."""
+        if source not in ("channels", "motions"):
+            raise ValueError(f"source must be 'channels' or 'motions' (got {source!r})")
+        if config.modules is None:
+            raise ValueError("config has no parsed modules section")
+        self.config = config
+        self.source = source
+        self.baseline = dict(config.reference.baseline if baseline is None else baseline)
+        v = config.vehicle
+        self.vehicle = v
+        sc, es = config.signal_chain, config.estimator
+        self.fs_hz = float(config.can.sample_rate_hz)
+        self.index = DofIndex(v)
+        self.modules = []
+        self.functionals, self.quantity_names, pending = module_quantities(v, self.index, config.modules, source)
+        names = self.quantity_names
+        n_q = len(names)
+        if source == "channels":
+            self.kin = Kinematics(v, self.functionals, names)
+            self.front = MotionFrontEnd(self.kin, self.fs_hz, sc.band_hz, sc.highpass_order, sc.lowpass_order,
+                                        sc.leak_corner_hz, sc.derivative_form, sc.gravity_correction)
+            proj = self.kin.Hp @ self.kin.H
+        else:
+            self.kin = None
+            self.front = _SignalFrontEnd(n_q, self.fs_hz, sc)
+            proj = np.eye(self.index.n)
+        settle_s = es.settle_s if es.settle_s is not None else self.front.settling_time_s(sc.settle_tol)
+        self.settle_ticks = int(round(settle_s * self.fs_hz))
+        self.gap_ticks = int(round(sc.gap_settle_s * self.fs_hz))
+        self.min_used_ticks = int(round(es.min_used_s * self.fs_hz))
+        noise = noise_model(es, self.fs_hz, self.kin, self.front) if (source == "channels" and es.algorithm == "bias_compensated") else None
+        self.fused = bool(fused) and source == "channels" and not es.tracking
+        # the fused kernel updates every module's RLS in one array (each RLS a view into it)
+        rls_offsets = []
+        total = 0
+        for _, spec, *_ in pending:
+            rls_offsets.append(total)
+            total += packed_layout(len(spec.parameters))[-1]
+        self._rls_flat = np.zeros(total)
+        n_known_total = sum(len(spec.known) * len(spec.parameters) for _, spec, *_ in pending)
+        self._known_flat = np.zeros(n_known_total)
+        n_comp_total = sum(2 * (2 * len(spec.parameters) + 2) for _, spec, *_, comp in pending if comp is not None)
+        self._comp_flat = np.zeros(n_comp_total)  # compliance histories (empty without such modules)
+        comp_off = 0
+        known_off = 0
+        for mi, (bogie, spec, base, elements, refs, inertia, comp) in enumerate(pending):
+            n_p = len(spec.parameters)
+            n_k = len(spec.known)
+            q_cols = np.arange(base, base + n_p)
+            slots = np.array([0 if p.motion == "displacement" else 1 for p in spec.parameters])
+            known_refs = refs[n_p:]
+            elements = elements[:n_p]
+            refs = refs[:n_p]
+            scale = np.where(np.abs(refs) > 0, np.abs(refs), 1.0)
+            theta0 = np.zeros(n_p) if es.theta0 == "zero" else refs / scale
+            positions = tuple(p.positions for p in spec.parameters)
+            quantities = tuple(p.quantity for p in spec.parameters)
+            ident = analyse_module(self.functionals[q_cols] @ proj, slots, spec.names, quantities, positions)
+            common = dict(batch_ticks=max(1, int(round(es.batch_s * self.fs_hz))),
+                          bias_compensation=noise is not None, bc_min_pivot_ratio=es.bc_min_pivot_ratio)
+            if es.tracking:  # parameters are relative to the reference: min_change is a fraction
+                rls = TrackingRLS(n_p, self.fs_hz, es.tracking_short_memory_s, theta0, es.p0_std_relative**2,
+                                  spec.names, long_forgetting_factor=es.forgetting_factor,
+                                  z_threshold=es.tracking_z_threshold, confirm_s=es.tracking_confirm_s,
+                                  # the change test ignores directions the data cannot resolve
+                                  min_change=np.where(ident.identifiable, es.tracking_min_change_relative, 1e300),
+                                  **common)
+            else:
+                o = rls_offsets[mi]
+                rls = RecursiveLeastSquares(n_p, es.forgetting_factor, theta0, es.p0_std_relative**2,
+                                            names=spec.names, buffer=self._rls_flat[o:o + packed_layout(n_p)[-1]],
+                                            **common)
+            m = ModuleRuntime(bogie, spec, q_cols, slots, base + n_p + n_k, inertia, refs, scale, elements, rls)
+            m.known_cols = np.arange(base + n_p, base + n_p + n_k)
+            m.known_slots = np.array([0 if k.motion == "displacement" else 1 for k in spec.known], dtype=int)
+            m.known_ref = known_refs
+            m.known_acc = self._known_flat[known_off:known_off + n_k * n_p].reshape(n_k, n_p)  # a view
+            m.known_off = known_off
+            known_off += n_k * n_p
+            m.slot_index = [(np.nonzero(slots == k)[0], q_cols[slots == k]) for k in (0, 1)]
+            if comp is not None:
+                size = 2 * (2 * n_p + 2)
+                m.comp = comp
+                m.comp_hist = self._comp_flat[comp_off:comp_off + size].reshape(2, 2 * n_p + 2)  # a view
+                m.comp_off = comp_off
+                comp_off += size
+            if noise is not None:
+                sxx, sxy = noise(m)
+                rls.set_noise_covariance(sxx, sxy)
+            m.ident = ident
+            self.modules.append(m)
+        self.bogie_names = tuple(bg.name for bg in v.bogies)
+        self._needs = module_needs(self.modules, v, self.bogie_names, self.kin, self.front)
+        self._last = np.full(len(v.channels_all) if source == "channels" else n_q, np.nan)
+        self._since_reset = 0
+        self._since_bad = {m.key: 10**12 for m in self.modules}
+        self._gap_run = {m.key: 0 for m in self.modules}  # invalid ticks in a row at the end of the last block
+        self.short_gap_ticks = int(round(sc.short_gap_s * self.fs_hz))  # daemon.short_gap_ms, via config.py
+        self._started = False
+        self.sample_index = -1
+        self.n_ticks = 0
+        # well-formed but physically implausible frames are blanked like lost ones (README, robustness)
+        self.plausibility = (FramePlausibility(v, self.fs_hz, getattr(config, "plausibility", None), self.kin)
+                             if source == "channels" else None)
+        self._fused_step = (FusedStep(self, rls_offsets, last=self._last, known_flat=self._known_flat,
+                                      rls_flat=self._rls_flat, comp_flat=self._comp_flat) if self.fused else None)
+        # estimates() solves every plain estimator in one call (rls_solve_many); tracking ones per module
+        self._packed = (PackedEstimates(self.modules, rls_offsets, self._rls_flat, self.baseline, self.min_used_ticks)
+                        if (self.modules and not es.tracking) else None)
+
+    @property
+    def needs(self) -> Mapping[str, tuple[np.ndarray, np.ndarray]]:
+        """Per module key (:attr:`modules`' ``key``, "<bogie>.<module>"): (the buses it reads, as
+        indices into :attr:`bogie_names`; the columns it reads: channels of
+        ``Vehicle.channels_all``, or quantities for ``source="motions"``). A bridged frame or a
+        lost value gates exactly the modules that read it."""
+        return MappingProxyType(self._needs)  # read-only (a view made per call: the core stays deep-copyable)
+
+    def channel_columns(self, module_key: str) -> np.ndarray:
+        """The columns module ``module_key`` reads (see :attr:`needs`)."""
+        return self._needs[module_key][1]
+
+    def _fused_to_attrs(self) -> None:
+        """Counters of the fused engine -> the attributes the staged path and checkpoints use."""
+        since_reset, started, since_bad, gap_run = self._fused_step.counters()
+        self._since_reset = since_reset
+        self._started = started
+        for m, s, g in zip(self.modules, since_bad, gap_run):
+            self._since_bad[m.key] = s
+            self._gap_run[m.key] = g
+
+    def _attrs_to_fused(self) -> None:
+        self._fused_step.set_counters(self._since_reset, self._started, [self._since_bad[m.key] for m in self.modules],
+                                 [self._gap_run[m.key] for m in self.modules])
+
+    def _fill(self, values: np.ndarray):
+        """Forward-fill NaN per column (hold the last finite value); bad (n, n_cols) mask."""
+        bad = ~np.isfinite(values)
+        if not bad.any():
+            self._last = values[-1].copy()
+            return values, bad
+        n = values.shape[0]
+        idx = np.where(bad, -1, np.arange(n)[:, None])
+        idx = np.maximum.accumulate(idx, axis=0)
+        cols = np.arange(values.shape[1])[None, :]
+        filled = np.where(idx >= 0, values[np.maximum(idx, 0), cols], self._last[None, :])
+        filled = np.where(np.isfinite(filled), filled, 0.0)
+        self._last = filled[-1].copy()
+        return filled, bad
+
+    def _weights(self, valid: np.ndarray, bad: np.ndarray) -> dict[str, np.ndarray]:
+        """Per module: 1 for a tick that enters its RLS, 0 for a bridged/invalid tick of a bus it
+        reads, a lost value of a channel it reads, the chain's settling after a (re)start and
+        ``gap_settle_s`` after any such stretch longer than ``daemon.short_gap_ms``."""
+        n = valid.shape[0]
+        if (self._since_reset >= self.settle_ticks and valid.all() and not bad.any()
+                and not any(self._gap_run.values())):
+            # the common case: a clean block after settling (no per-module work)
+            ones = np.ones(n)
+            out = {}
+            for m in self.modules:
+                k = m.key
+                since = self._since_bad[k]
+                if since >= self.gap_ticks:
+                    out[k] = ones
+                else:
+                    out[k] = (since + np.arange(1, n + 1) > self.gap_ticks).astype(np.float64)
+                self._since_bad[k] = since + n
+            self._since_reset += n
+            return out
+        t = self._since_reset + np.arange(1, n + 1)
+        settled = t > self.settle_ticks
+        out = {}
+        for m in self.modules:
+            need, cols = self._needs[m.key]
+            ok = np.all(valid[:, need], axis=1)
+            if cols.size:
+                ok &= ~np.any(bad[:, cols], axis=1)
+            # only a gap longer than daemon.short_gap_ms restarts the gap_settle_s count (a lone
+            # lost frame is gated itself; 1 % random loss would otherwise gate nearly every tick)
+            gap = self._gap_run.get(m.key, 0)
+            if gap == 0 and ok.all():
+                since = self._since_bad[m.key] + np.arange(1, n + 1)
+            else:
+                since = np.empty(n, np.int64)
+                s_ = self._since_bad[m.key]
+                for i in range(n):
+                    if ok[i]:
+                        if gap > self.short_gap_ticks:
+                            s_ = 0
+                        gap = 0
+                    else:
+                        gap += 1
+                    s_ += 1
+                    since[i] = s_
+                self._gap_run[m.key] = gap
+            self._since_bad[m.key] = int(since[-1])
+            out[m.key] = (ok & settled & (since > self.gap_ticks)).astype(np.float64)
+        self._since_reset += n
+        return out
+
+    def _run(self, sample_index, values, valid, reset: bool) -> None:
+        n = values.shape[0]
+        if n == 0:
+            return
+        filled, bad = self._fill(values)
+        if reset or not self._started:
+            self.front.reset(filled[0])
+            self._comp_flat[...] = 0.0
+            self._since_reset = 0
+            self._started = True
+        s = self.front.process(filled)
+        w = self._weights(valid, bad)
+        for m in self.modules:
+            X = np.empty((n, len(m.q_cols)))
+            for k, (where, q) in enumerate(m.slot_index):
+                if where.size:
+                    X[:, where] = s[k][:, q]
+            if m.comp is not None:
+                X, Y = self._compliant_xy(m, s, X)
+            else:
+                X *= m.scale
+                Y = m.inertia * s[2][:, m.q_out]
+            wb = w[m.key]
+            if isinstance(m.rls, TrackingRLS):
+                before = m.rls.n_updates_total
+                if m.rls.update(X, Y, wb):  # restarted after this block: known terms restart too
+                    m.known_acc[...] = 0.0
+                    m.frozen = False
+                    continue
+                used = m.rls.n_updates_total - before
+            else:
+                used = m.rls.update(X, Y, wb)
+            m.frozen = used == 0
+            if m.known_cols.size and used:  # discounted by used ticks after each (weight-0 ticks do not forget)
+                K = np.empty((n, m.known_cols.size))
+                for k in range(m.known_cols.size):
+                    K[:, k] = s[m.known_slots[k]][:, m.known_cols[k]]
+                ck.known_accumulate(K, np.ascontiguousarray(X), np.ascontiguousarray(wb, np.float64),
+                                    float(m.rls.forgetting_factor), int(used), m.known_acc)
+        self.sample_index = int(sample_index[-1])
+        self.n_ticks += n
+
+    def _compliant_xy(self, m: ModuleRuntime, s, Xraw):
+        """Regressors and output of a module with bearing compliance (modules.bearing_compliance_terms):
+
+            Y = I A2[y] + cy D1^2[a_z],   X_j = theta_ref_j (A2[x_j] + cx_j x_j'')
+
+        y, x_j, a_z the chain's slots (output, columns, the motor's vertical acceleration), x_j''
+        the second derivative of column j's row: A2[slot 2] for a displacement column, A D1[slot 2]
+        for a velocity column, a_z'' = D1^2[slot 2] (slot k = T^(2-k) H[a]). A = (1 + z^-1)/2 and
+        D1 = (1 - z^-1)/dt = S A (S the bilinear differentiator, exact), so A2 = A^2 is one more
+        common filter of the whole module and no differentiator sees a pole at Nyquist. Updates
+        the module's two-tick history in place (the fused kernel's twin)."""
+        q_bear, q_mz, cx, cy = m.comp
+        n, n_p = Xraw.shape
+        R = np.empty((n + 2, 2 * n_p + 2))
+        R[0] = m.comp_hist[1]
+        R[1] = m.comp_hist[0]
+        R[2:, :n_p] = Xraw
+        R[2:, n_p] = s[2][:, m.q_out]
+        R[2:, n_p + 1:2 * n_p + 1] = s[2][:, q_bear]
+        R[2:, 2 * n_p + 1] = s[2][:, q_mz]
+        x0, x1, x2 = R[2:], R[1:-1], R[:-2]
+        a2 = (0.25 * x0 + 0.5 * x1) + 0.25 * x2
+        hd, fs2 = 0.5 * self.fs_hz, self.fs_hz * self.fs_hz
+        b = slice(n_p + 1, 2 * n_p + 1)
+        corr = np.where(m.slots == 0, a2[:, b], (x0[:, b] - x2[:, b]) * hd)
+        X = (a2[:, :n_p] + cx * corr) * m.scale
+        mz = 2 * n_p + 1
+        Y = m.inertia * a2[:, n_p] + cy * (((x0[:, mz] - 2.0 * x1[:, mz]) + x2[:, mz]) * fs2)
+        m.comp_hist[0] = R[-1]
+        m.comp_hist[1] = R[-2]
+        return X, Y
+
+    # -- public ------------------------------------------------------------------------------
+    def step(self, block: TickBlock) -> None:
+        """Consume a block of ticks (channel values in SI, ``Vehicle.channels_all`` columns)."""
+        if self.source != "channels":
+            raise ValueError("this core is driven by motions: use step_motions()")
+        values = np.asarray(block.values, dtype=np.float64)
+        if values.ndim != 2 or values.shape[1] != len(self.vehicle.channels_all):
+            raise ValueError(f"TickBlock.values must be (n, {len(self.vehicle.channels_all)}) (got {values.shape})")
+        if values.shape[0] == 0:
+            return
+        valid = np.asarray(block.valid, bool).reshape(values.shape[0], -1)
+        if valid.shape[1] != len(self.bogie_names):
+            raise ValueError(f"TickBlock.valid must be (n, {len(self.bogie_names)}) (got {np.shape(block.valid)})")
+        if self.fused:
+            values = np.ascontiguousarray(values, np.float64)
+            valid = np.ascontiguousarray(valid, np.bool_)
+            if self.plausibility is not None:
+                values, valid = self.plausibility.check_arrays(values, valid, bool(block.reset))
+            self._fused_step.run(values, valid, bool(block.reset))
+            self.sample_index = int(block.sample_index[-1])
+            self.n_ticks += values.shape[0]
+        else:
+            if self.plausibility is not None:
+                checked = self.plausibility.check(TickBlock(block.sample_index, values, valid, block.status, block.reset))
+                values, valid = checked.values, checked.valid
+            self._run(np.asarray(block.sample_index), values, valid, bool(block.reset))
+
+    def motion_signals(self, displacement, velocity, acceleration) -> np.ndarray:
+        """(n, n_q) inputs of :meth:`step_motions` from true body DOF motions (n, n_dof) in
+        :class:`~locomon_edge.kinematics.DofIndex` order: stiffness columns take displacement,
+        damping columns velocity, outputs acceleration."""
+        out = np.empty((np.shape(displacement)[0], len(self.quantity_names)))
+        kinds = self._quantity_kinds()
+        for kind, src in (("d", displacement), ("v", velocity), ("a", acceleration)):
+            sel = kinds == kind
+            out[:, sel] = np.asarray(src, float) @ self.functionals[sel].T
+        return out
+
+    def _quantity_kinds(self) -> np.ndarray:
+        kinds = np.empty(len(self.quantity_names), dtype="<U1")
+        for m in self.modules:
+            kinds[m.q_cols] = np.where(m.slots == 0, "d", "v")
+            if m.known_cols.size:
+                kinds[m.known_cols] = np.where(m.known_slots == 0, "d", "v")
+            kinds[m.q_out] = "a"
+        return kinds
+
+    def step_motions(self, sample_index, signals, valid=None, reset: bool = False) -> None:
+        """Ground-truth path: ``signals`` (n, n_q) per :attr:`quantity_names` (see
+        :meth:`motion_signals`)."""
+        if self.source != "motions":
+            raise ValueError("this core is driven by channels: use step()")
+        signals = np.asarray(signals, dtype=np.float64)
+        n = signals.shape[0]
+        valid = np.ones((n, len(self.bogie_names)), bool) if valid is None else np.asarray(valid, bool)
+        self._run(np.asarray(sample_index), signals, valid, reset)
+
+    def _solutions(self, with_cov: bool = True):
+        """Per module (theta SI, cov, P) in module order: the RLS solution, corrected for known
+        terms theta' = theta_rls' - c P' r' (r' = sum w x' x_known), exact for lambda = 1.
+        ``with_cov=False`` (values only): cov and P are None (P is then read only for modules
+        with known terms); theta is the same array of the same bits either way."""
+        mods = self.modules
+        thetas = [m.rls.theta for m in mods]  # read-only views, valid until the next update
+        covs = [m.rls.covariance() for m in mods] if with_cov else None
+        out = []
+        for i, m in enumerate(mods):
+            th = thetas[i]
+            cov = covs[i] if with_cov else None
+            P = m.rls.P if (with_cov or m.spec.known) else None
+            if m.spec.known:
+                th = th.copy()
+                if with_cov:
+                    cov = cov.copy()
+                for k, (src, j, c_ref) in enumerate(known_sources(self.modules, m)):
+                    if src is None:
+                        c, var_c = c_ref, 0.0
+                    else:
+                        c = float(thetas[src][j] * mods[src].scale[j])
+                        var_c = float(covs[src][j, j] * mods[src].scale[j] ** 2) if with_cov else 0.0
+                    g = P @ m.known_acc[k]
+                    th -= c * g
+                    if with_cov:
+                        cov += var_c * np.outer(g, g)
+            out.append((th * m.scale, cov, P))
+        return out
+
+    def estimate_keys(self) -> list[tuple[str, str, str]]:
+        """(bogie, module, name) of every row of :meth:`estimates`, in its order (static)."""
+        keys = []
+        for m in self.modules:
+            keys.extend((t["bogie"], t["module"], t["name"]) for t in estimate_layout(m, self.baseline)[2])
+        return keys
+
+    def estimate_values(self) -> np.ndarray:
+        """The ``estimate`` of every row of :meth:`estimates` (same order, same values to the bit)
+        without the uncertainties and records: what a history of the estimates needs."""
+        if self._packed is not None:
+            return self._packed.values()
+        return self._estimate_values_per_module()
+
+    def _estimate_values_per_module(self) -> np.ndarray:
+        """:meth:`estimate_values` module by module (the reference twin of the packed path)."""
+        parts = []
+        for m, (theta, _, _) in zip(self.modules, self._solutions(with_cov=False)):
+            parts.append(theta)
+            rows = estimate_layout(m, self.baseline)[1]
+            if rows:
+                parts.append(np.array([float(w @ theta) for w in rows]))
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def estimates(self) -> list[ParameterEstimate]:
+        """Every parameter, then every identifiable combination, of every bogie and module.
+
+        Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
+        solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
+        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. Plain estimators are
+        solved in one call (:class:`~locomon_edge.core.packed.PackedEstimates`), the records built from flat lists; tracking
+        estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
+        if self._packed is not None:
+            return self._packed.records(self.sample_index)
+        return self._estimates_per_module()
+
+    def _estimates_per_module(self) -> list[ParameterEstimate]:
+        """:meth:`estimates` module by module through the estimators' lazy properties: the
+        parameters' rows elementwise over all modules at once, the combinations' quadratic forms
+        in one kernel call a module (:func:`~locomon_edge.core.fused_kernel.combination_stats`)."""
+        sols = self._solutions()
+        si = self.sample_index
+        mods = self.modules
+        # the parameters' rows of every module at once (elementwise, so the same bits as per module)
+        sc = np.concatenate([m.scale for m in mods])
+        d0 = (sc * np.concatenate([m.rls.p0 for m in mods])) * sc
+        vals_all = np.concatenate([th for th, _, _ in sols])
+        stds_all = np.sqrt(np.maximum((np.concatenate([cov.diagonal() for _, cov, _ in sols]) * sc) * sc, 0.0)).tolist()
+        ress_all = np.sqrt(np.maximum((np.concatenate([P.diagonal() for _, _, P in sols]) * sc) * sc, 0.0) / d0).tolist()
+        vl = vals_all.tolist()
+        out = []
+        new = object.__new__
+        a = 0
+        for m, (theta, cov_n, P_n) in zip(mods, sols):
+            W, wrows, templates, idents = estimate_layout(m, self.baseline)
+            n = theta.shape[0]
+            vals, stds, ress = vl[a:a + n], stds_all[a:a + n], ress_all[a:a + n]
+            if wrows:
+                vals.extend([float(w @ theta) for w in wrows])  # as estimate_values
+                sd = np.empty(len(wrows))
+                rs = np.empty(len(wrows))
+                ck.combination_stats(W, np.ascontiguousarray(cov_n), np.ascontiguousarray(P_n), m.scale, d0[a:a + n], sd, rs)
+                stds.extend(sd.tolist())
+                ress.extend(rs.tolist())
+            a += n
+            used = m.rls.n_updates >= self.min_used_ticks
+            frozen = bool(m.frozen)
+            for tmpl, ident, v, sd, r in zip(templates, idents, vals, stds, ress):
+                e = new(ParameterEstimate)  # filled field by field (see layout.ESTIMATE_FIELDS)
+                d = e.__dict__
+                d.update(tmpl)
+                d["estimate"] = v
+                d["std"] = sd
+                d["settled"] = bool(used and ident and r < 0.5)
+                d["sample_index"] = si
+                d["frozen"] = frozen
+                out.append(e)
+        return out
+
+    def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:
+        """(bogie, module, name) -> (weights over the module's parameters, parameter names)."""
+        out = {}
+        for m in self.modules:
+            for j, p in enumerate(m.spec.parameters):
+                w = np.zeros(len(m.spec.parameters))
+                w[j] = 1.0
+                out[(m.bogie, m.spec.name, p.name)] = (w, m.spec.names)
+            for c in m.ident.combinations:
+                out[(m.bogie, m.spec.name, c.name)] = (c.weights, m.spec.names)
+        return out
+
+    def reset(self, bogie: str | None = None, module: str | None = None) -> None:
+        """Restart the estimators of the matching modules at their prior (filters keep running)."""
+        for m in self.modules:
+            if (bogie is None or m.bogie == bogie) and (module is None or m.spec.name == module):
+                m.rls.reset()
+                m.known_acc[...] = 0.0
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Flat ``{key: numpy array}`` of all filter and estimator state (``np.savez``-able)."""
+        if self.fused:
+            self._fused_to_attrs()
+        nested = {
+            "meta": {"version": STATE_VERSION, "config_hash": self.config.config_hash, "source": self.source,
+                     "since_reset": self._since_reset, "started": int(self._started),
+                     "sample_index": self.sample_index, "n_ticks": self.n_ticks, "last": self._last.copy()},
+            "since_bad": dict(self._since_bad),
+            "front": self.front.state_dict(),
+            "rls": {m.key: m.rls.state_dict() for m in self.modules},
+            "frozen": {m.key: int(m.frozen) for m in self.modules},
+            "known": {m.key: m.known_acc.copy() for m in self.modules},
+            "gap_run": dict(self._gap_run),
+        }
+        if self._comp_flat.size:  # only with bearing-compliance modules (layout unchanged without)
+            nested["compliance"] = {m.key: m.comp_hist.copy() for m in self.modules if m.comp is not None}
+        if self.plausibility is not None:
+            nested["plausibility"] = self.plausibility.state_dict()
+        return flatten(nested)
+
+    def load_state_dict(self, flat: dict) -> None:
+        d = unflatten(flat)
+        meta = d["meta"]
+        if str(meta["config_hash"]) != self.config.config_hash:
+            raise ValueError(f"checkpoint was made with config {meta['config_hash']}, this core runs {self.config.config_hash}")
+        if str(meta["source"]) != self.source or int(meta["version"]) != STATE_VERSION:
+            raise ValueError(f"checkpoint was made by a different core (source {str(meta['source'])!r}, state version "
+                             f"{int(meta['version'])}; this core: {self.source!r}, version {STATE_VERSION})")
+        self.front.load_state_dict(restore(d["front"]))
+        for m in self.modules:
+            m.rls.load_state_dict(restore(d["rls"][m.key]))
+            m.frozen = bool(int(d["frozen"][m.key]))
+            acc = np.asarray(d["known"][m.key], float)
+            if acc.shape != m.known_acc.shape:
+                raise ValueError(f"checkpoint known-term state of {m.key} has shape {acc.shape}, expected {m.known_acc.shape}")
+            m.known_acc[...] = acc
+        for m in self.modules:
+            if m.comp is not None:
+                h = np.asarray(d.get("compliance", {}).get(m.key, np.zeros(0)), float)
+                if h.shape != m.comp_hist.shape:
+                    raise ValueError(f"checkpoint bearing-compliance state of {m.key} has shape {h.shape}, expected {m.comp_hist.shape}")
+                m.comp_hist[...] = h
+        for m in self.modules:
+            self._since_bad[m.key] = int(d["since_bad"][m.key])
+            self._gap_run[m.key] = int(d["gap_run"][m.key])
+        if self.plausibility is not None:
+            self.plausibility.load_state_dict(restore(d["plausibility"]))
+        self._since_reset = int(meta["since_reset"])
+        self._started = bool(int(meta["started"]))
+        self.sample_index = int(meta["sample_index"])
+        self.n_ticks = int(meta["n_ticks"])
+        self._last[...] = np.asarray(meta["last"], float)
+        if self.fused:
+            self._attrs_to_fused()
