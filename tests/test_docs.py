@@ -22,7 +22,7 @@ README_MAX_LINES = 150
 
 # A room being renamed or folded into another: its old name on disk counts as the new one, and
 # either name in a table counts as the new one. An entry whose old name is gone does nothing.
-MOVING = {"_validate": "schema", "core_kernel": "core"}
+MOVING: dict[str, str] = {}  # old room name -> new one while a rename is in progress
 
 # pages that record history and may carry times of day and issue numbers
 HISTORY_PAGES = ("changelog.md", "results/")

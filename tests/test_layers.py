@@ -34,14 +34,12 @@ L0, L1, L2, L3 = 0, 1, 2, 3
 LAYER_NAME = {L0: "L0 data", L1: "L1 numeric", L2: "L2 adapters", L3: "L3 apps"}
 
 # module name (relative to locomon_edge; the package's own __init__ is "__init__") -> layer.
-# Glob patterns; the first match wins. Both sides of a rename in progress are listed
-# (_validate/schema; core.py + core_kernel.py / the core/ package).
+# Glob patterns; the first match wins.
 LAYERS: list[tuple[str, int]] = [
     # L0 data: plain records, settings and the wire contract; stdlib and numpy only
     ("__init__", L0),  # __version__; importing it points numba's cache (ALLOWED)
     ("errors", L0),
     ("schema", L0),
-    ("_validate", L0),
     ("records", L0),
     ("protocol", L0),
     ("vehicle", L0),
@@ -61,7 +59,6 @@ LAYERS: list[tuple[str, int]] = [
     ("estimation.*", L1),
     ("core", L1),
     ("core.*", L1),
-    ("core_kernel", L1),
     ("diagnosis", L1),
     ("diagnosis.*", L1),
     ("pipeline.build", L2),  # the factories from the config: loads the DBC (before pipeline.*)
@@ -121,14 +118,6 @@ ALLOWED: list[tuple[tuple[str, ...], str, str]] = [
     (("core", "core.*"), "_blas",
      "the core builds its geometry matrices with BLAS on one thread, so every process (daemon, "
      "analyze, tools, tests) computes them to the bit; the core's only touch of process state"),
-    (("core", "core.*"), "json",
-     "MonitoringCore(config) without baseline= reads reference.baseline_file, so that direct "
-     "calls behave as before; the baseline should come in as an argument"),
-    (("core", "core.*"), "read_text()",
-     "the same reference.baseline_file read"),
-    (("core", "core.*"), "daemon_settings",
-     "the core reads daemon.short_gap_ms through short_gap_s(); the config should resolve it "
-     "into the signal chain's own settings"),
     (("ticks",), "frames.dbc",
      "TickAssembler.from_config loads the DBC when called without a codec (pipeline.build does "
      "so); the DBC load belongs in pipeline.build.assembler"),

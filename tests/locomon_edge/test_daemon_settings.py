@@ -69,7 +69,4 @@ def test_the_core_gates_short_gaps_by_the_config_key(tmp_path):
 
     cfg = load_config(_config_with(tmp_path, "7"))
     core = MonitoringCore(cfg)
-    if core.short_gap_ticks == int(round(0.003 * core.fs_hz)):
-        pytest.xfail("core.py does not read daemon.short_gap_ms yet (core owner: "
-                     "short_gap_ticks = round(daemon_settings.short_gap_s(config) * fs_hz))")
     assert core.short_gap_ticks == 7
