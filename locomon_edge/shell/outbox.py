@@ -13,10 +13,14 @@ Retention (bounded, in :meth:`_retention`): snapshots older than ``thin_after_da
 one an hour; snapshots and *acknowledged* alarms older than ``retention_days`` are deleted; if the
 file still exceeds ``max_mib``, the oldest snapshots go first, then the oldest acknowledged alarms;
 an unacknowledged alarm is never evicted. Raw windows follow their alarm. Evictions are counted.
+
+An outbox is a context manager: ``with Outbox(path, settings) as outbox`` (or ``async with``, which
+closes it on a worker thread) flushes what is queued and stops the writer on any exit.
 """
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 import logging
@@ -175,7 +179,20 @@ class Outbox:
             return False
         return done.wait(timeout)
 
+    def __enter__(self) -> Outbox:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    async def __aenter__(self) -> Outbox:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await asyncio.to_thread(self.close)  # the flush waits for the disk: not on the loop thread
+
     def close(self, timeout: float = 10.0) -> None:
+        """Write what is queued, then stop the writer thread (each wait at most ``timeout``)."""
         self.flush(timeout)
         try:
             self._queue.put(("stop",), timeout=timeout)

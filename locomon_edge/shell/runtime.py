@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import copy
 import ctypes
 import ctypes.util
@@ -30,7 +31,7 @@ from .handlers import ZenohHandlers
 from .memory import drop_clean_library_pages
 from .outbox import Outbox
 from .sdnotify import Notifier
-from .sources import FrameSource
+from .sources import FrameSource, opened
 
 log = logging.getLogger("locomon_edge.daemon")
 ALARM_PERSIST_TIMEOUT_S = 0.5  # longest an alarm event waits for the outbox's commit before it is published
@@ -493,9 +494,22 @@ class Daemon:
                 for i, b in enumerate(self.vehicle.bogies)]
 
     async def run(self) -> int:
-        from .zenoh_link import ZenohLink, zenoh_config
-
+        """Build, warm up and restore; open the outbox, the Zenoh link and the sources; serve until
+        SIGTERM/SIGINT, the end of a recording or a fatal error. Everything opened is released on
+        any exit path, newest first (one ``AsyncExitStack``): the tasks, the sources, the last
+        estimates and health, the link, the last checkpoint, the outbox."""
         loop = asyncio.get_running_loop()
+        self._start()
+        async with contextlib.AsyncExitStack() as stack:
+            try:
+                await self._open(stack, loop)
+                return await self._serve(stack)
+            finally:
+                self.notifier.stopping()  # before the stack releases anything
+
+    def _start(self) -> None:
+        """Everything before the first resource: the chain built, its kernels warm, the checkpoint
+        restored (no bus, session or outbox is open yet)."""
         self.t_start = time.monotonic()
         self._clock_sync = False if self.opts.replay else clock_synchronised()
         self.notifier.status("compiling")
@@ -512,66 +526,80 @@ class Daemon:
         # LLVM's code pages (66 MiB) are needed only to compile or load kernels: out of RSS now (shell/memory.py)
         log.info("%.0f MiB of LLVM code unmapped after warm-up", drop_clean_library_pages() / 2**20)
         self._restore()
+
+    async def _open(self, stack: contextlib.AsyncExitStack, loop: asyncio.AbstractEventLoop) -> None:
+        """Open the resources in the order they depend on each other, each registered on ``stack``
+        so it is released in the reverse order."""
+        from .zenoh_link import ZenohLink, zenoh_config
+
         d, z = self.shell.daemon, self.shell.zenoh
+        stack.callback(self._stopped)
         d.state_dir.mkdir(parents=True, exist_ok=True)
-        self.outbox = Outbox(d.state_dir / self.shell.outbox.file, self.shell.outbox)
+        self.outbox = await stack.enter_async_context(Outbox(d.state_dir / self.shell.outbox.file, self.shell.outbox))
         self._resume_alarm_numbering()
-        tasks: list[asyncio.Task] = []
+        stack.push_async_callback(self._last_checkpoint)  # needs the chain and the outbox, not the link
+        conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
+        self.link = stack.enter_context(ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop))
+        ZenohHandlers(self).declare(self.link)
+        stack.push_async_callback(self._last_publication)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.stop_event.set)
+        self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
+        self.sources = self._make_sources()
+        for src in self.sources:
+            stack.enter_context(opened(src, loop))
+        self.notifier.ready(f"running ({self.source_kind})")
+        log.info("ready in %.2f s (vehicle %s, %s)", time.monotonic() - self.t_start, self.vid,
+                 ", ".join(s.describe() for s in self.sources))
+
+    async def _serve(self, stack: contextlib.AsyncExitStack) -> int:
+        d = self.shell.daemon
+        tasks = [
+            asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
+            asyncio.create_task(self._every(d.publish_interval_ms / 1000, self.publish_estimates), name="estimates"),
+            asyncio.create_task(self._every(d.health_interval_ms / 1000, self._health_tick), name="health"),
+            asyncio.create_task(self._every(self.shell.outbox.snapshot_interval_s, self.snapshot), name="snapshot"),
+            asyncio.create_task(self._checkpoint_loop(), name="checkpoint"),
+            asyncio.create_task(self._lag_monitor(), name="lag"),
+        ]
+        stop_wait = asyncio.create_task(self.stop_event.wait())
+        runs = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
+        tasks += [stop_wait, *runs]
+        stack.push_async_callback(_cancel, tasks)
+        done, _ = await asyncio.wait([stop_wait, *runs], return_when=asyncio.FIRST_COMPLETED)
+        for t in done:
+            if t is not stop_wait and t.exception() is not None:
+                raise t.exception()
+        if self.sources and all(s.done for s in self.sources):  # the end of the recording
+            self.pipeline.flush()
+        return 1 if self.fatal else 0
+
+    async def _last_publication(self) -> None:
+        """At exit, after the sources are closed: the last estimates and health."""
         try:
-            conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
-            self.link = ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop)
-            ZenohHandlers(self).declare(self.link)
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                loop.add_signal_handler(sig, self.stop_event.set)
-            self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
-            self.sources = self._make_sources()
-            for src in self.sources:
-                src.open(loop)
-            self.notifier.ready(f"running ({self.source_kind})")
-            log.info("ready in %.2f s (vehicle %s, %s)", time.monotonic() - self.t_start, self.vid,
-                     ", ".join(s.describe() for s in self.sources))
-            tasks = [
-                asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
-                asyncio.create_task(self._every(d.publish_interval_ms / 1000, self.publish_estimates), name="estimates"),
-                asyncio.create_task(self._every(d.health_interval_ms / 1000, self._health_tick), name="health"),
-                asyncio.create_task(self._every(self.shell.outbox.snapshot_interval_s, self.snapshot), name="snapshot"),
-                asyncio.create_task(self._checkpoint_loop(), name="checkpoint"),
-                asyncio.create_task(self._lag_monitor(), name="lag"),
-            ]
-            stop_wait = asyncio.create_task(self.stop_event.wait())
-            runs = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
-            tasks += runs
-            done, _ = await asyncio.wait([stop_wait, *runs], return_when=asyncio.FIRST_COMPLETED)
-            for t in done:
-                if t is not stop_wait and t.exception() is not None:
-                    raise t.exception()
-            if self.sources and all(s.done for s in self.sources):  # the end of the recording
-                self.pipeline.flush()
-            return 1 if self.fatal else 0
-        finally:
-            self.notifier.stopping()
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-            for s in self.sources:
-                s.close()
-            try:
-                if self.link is not None:
-                    self.publish_estimates()
-                    self.link.put(protocol.HEALTH, self.health())
-            except Exception:  # noqa: BLE001
-                log.exception("final publish failed")
-            try:
-                self._capture_raw(force=True)
-                await self.checkpoint()
-            except Exception:  # noqa: BLE001
-                log.exception("final checkpoint failed")
-            if self.outbox is not None:
-                await asyncio.to_thread(self.outbox.close)
-            if self.link is not None:
-                self.link.close()
-            self.notifier.close()
-            log.info("stopped")
+            self.publish_estimates()
+            self.link.put(protocol.HEALTH, self.health())
+        except Exception:  # noqa: BLE001
+            log.exception("final publish failed")
+
+    async def _last_checkpoint(self) -> None:
+        """At exit: the raw windows still pending, then a checkpoint of the last sample."""
+        try:
+            self._capture_raw(force=True)
+            await self.checkpoint()
+        except Exception:  # noqa: BLE001
+            log.exception("final checkpoint failed")
+
+    def _stopped(self) -> None:
+        self.notifier.close()
+        log.info("stopped")
+
+
+async def _cancel(tasks: list[asyncio.Task]) -> None:
+    """Cancel ``tasks`` and wait until each has ended (their errors are theirs to log)."""
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
 
 
 def _stats_ms(lat: np.ndarray) -> dict:

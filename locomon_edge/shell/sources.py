@@ -22,12 +22,14 @@ never fires again after the interface went away) cannot stall us for longer than
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import logging
 import math
 import socket
 import time
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Protocol
 
 import numpy as np
@@ -79,6 +81,17 @@ class FrameSource(Protocol):
 
     def close(self) -> None:
         """Stop delivering frames."""
+
+
+@contextlib.contextmanager
+def opened(source: FrameSource, loop: asyncio.AbstractEventLoop) -> Iterator[FrameSource]:
+    """``source`` delivering frames on ``loop`` for the ``with`` block and closed on any exit, even
+    when it could not open (a bus that is down keeps retrying from :meth:`FrameSource.check`)."""
+    source.open(loop)
+    try:
+        yield source
+    finally:
+        source.close()
 
 
 def parse_raw_frames(buf: np.ndarray, sizes: np.ndarray, t: float, bus: int) -> FrameBatch:

@@ -7,7 +7,9 @@ replace its endpoints (:func:`locomon_edge.zsession.zenoh_config`). Every put us
 1 kHz path with it. Zenoh runs callbacks on its own threads,
 which share the GIL with the loop, so they call ``loop.call_soon_threadsafe`` and return.
 Everything declared is undeclared in :meth:`close` (a declared callback subscriber can hang the
-process at exit otherwise).
+process at exit otherwise). The link is a context manager, as ``zenoh.open`` is: ``with
+ZenohLink(conf, prefix, loop) as link`` opens the session and closes it on any exit; what fails to
+close is logged as a warning.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ log = logging.getLogger(__name__)
 
 
 class ZenohLink:
+    """The daemon's session under ``prefix`` (``locomon/<vehicle>``): opened here, closed by
+    :meth:`close` or at the end of a ``with`` block."""
+
     def __init__(self, conf, prefix: str, loop):
         import zenoh
 
@@ -28,11 +33,18 @@ class ZenohLink:
         self.session = zenoh.open(conf)
         self.prefix = prefix.rstrip("/")
         self.loop = loop
-        self._declared: list = []
+        self._declared: list[tuple[str, object]] = []  # (key expression, publisher/queryable/subscriber)
         self._publishers: dict[str, object] = {}
         self.puts = 0
         self.put_errors = 0
         self.callbacks_dropped = 0
+        self._closed = False
+
+    def __enter__(self) -> ZenohLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def key(self, suffix: str) -> str:
         return f"{self.prefix}/{suffix}" if suffix else self.prefix
@@ -46,7 +58,7 @@ class ZenohLink:
                 congestion_control=self._z.CongestionControl.DROP,
             )
             self._publishers[key] = pub
-            self._declared.append(pub)
+            self._declared.append((key, pub))
         return pub
 
     def matched(self, suffix: str) -> bool:
@@ -85,23 +97,29 @@ class ZenohLink:
         return callback
 
     def declare_queryable(self, suffix: str, handler) -> None:
-        """``handler(query)`` runs on the loop; it must reply and then ``query.drop()``."""
-        q = self.session.declare_queryable(self.key(suffix), self._to_loop(handler), complete=True)
-        self._declared.append(q)
+        """``handler(query)`` runs on the loop; it must reply and then drop the query (``with query:``)."""
+        key = self.key(suffix)
+        self._declared.append((key, self.session.declare_queryable(key, self._to_loop(handler), complete=True)))
 
     def declare_subscriber(self, suffix: str, handler) -> None:
-        s = self.session.declare_subscriber(self.key(suffix), self._to_loop(handler))
-        self._declared.append(s)
+        key = self.key(suffix)
+        self._declared.append((key, self.session.declare_subscriber(key, self._to_loop(handler))))
 
     def close(self) -> None:
-        for obj in reversed(self._declared):
+        """Undeclare everything declared (newest first), then close the session. Idempotent; an
+        undeclaration or a close that fails is logged as a warning and the rest still runs."""
+        if self._closed:
+            return
+        self._closed = True
+        for key, obj in reversed(self._declared):
             try:
                 obj.undeclare()
-            except Exception:  # noqa: BLE001 - already undeclared / session gone
-                pass
+            except Exception as e:  # noqa: BLE001 - one failure must not keep the others declared
+                log.warning("zenoh: undeclaring the %s on %s failed: %s", type(obj).__name__, key, e)
         self._declared.clear()
         self._publishers.clear()
         try:
             self.session.close()
-        except Exception:  # noqa: BLE001
-            pass
+        except Exception as e:  # noqa: BLE001
+            log.warning("zenoh: closing the session failed: %s", e)
+
