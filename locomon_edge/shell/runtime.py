@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, protocol
+from ..errors import LocomonError
 from ..pipeline import build
 from ..pipeline.driver import FramePipeline
 from ..pipeline.processing import Processing
@@ -71,7 +72,9 @@ class Daemon:
         self.vehicle = cfg.vehicle
         self.vid = cfg.vehicle.id
         self.rate = float(cfg.can.sample_rate_hz)
-        self.stop_event = asyncio.Event()  # set by SIGTERM/SIGINT, or when processing keeps failing
+        self.processing_failed = asyncio.Event()  # set when processing keeps failing (a critical end)
+        self._main: asyncio.Task | None = None  # the task serving (run): what SIGTERM/SIGINT cancels
+        self._signalled = False
         self.notifier = Notifier.from_env()
         self.sources: list[FrameSource] = []  # built in run(): the buses, or the recording replayed
         self.source_kind = "replay" if opts.replay else "socketcan"
@@ -281,7 +284,7 @@ class Daemon:
             log.exception("processing failed (%d in a row)", self.consecutive_errors)
             if self.consecutive_errors >= 50:
                 self.fatal = "processing keeps failing"
-                self.stop_event.set()
+                self.processing_failed.set()
 
     def _on_block(self, blk, first: int, last: int) -> None:
         """The pipeline stepped the core on ``blk`` (samples first..last): keep its samples for raw
@@ -534,6 +537,9 @@ class Daemon:
 
         d, z = self.shell.daemon, self.shell.zenoh
         stack.callback(self._stopped)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._on_signal, sig.name)
+            stack.callback(loop.remove_signal_handler, sig)
         d.state_dir.mkdir(parents=True, exist_ok=True)
         self.outbox = await stack.enter_async_context(Outbox(d.state_dir / self.shell.outbox.file, self.shell.outbox))
         self._resume_alarm_numbering()
@@ -542,8 +548,6 @@ class Daemon:
         self.link = stack.enter_context(ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop))
         ZenohHandlers(self).declare(self.link)
         stack.push_async_callback(self._last_publication)
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, self.stop_event.set)
         self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
         self.sources = self._make_sources()
         for src in self.sources:
@@ -553,6 +557,30 @@ class Daemon:
                  ", ".join(s.describe() for s in self.sources))
 
     async def _serve(self, stack: contextlib.AsyncExitStack) -> int:
+        """Run the task set until a signal cancels this (the main) task or a critical task ends.
+
+        *Critical*: each source's ``run`` and the processing path (``processing_failed``, set when
+        the core keeps failing). One that ends ends the daemon: normally at the end of a recording
+        (exit 0), with a fatal message and exit 1 when it failed. *Transient*: the watchdog, the
+        estimates, health and snapshot publication, the checkpoints and the loop-lag monitor; they
+        log their errors and go on. Both sets are cancelled first on the way out."""
+        transient = self._start_transient()
+        critical = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
+        critical.append(asyncio.create_task(self.processing_failed.wait(), name="processing"))
+        stack.push_async_callback(_cancel, transient + critical)
+        self._main = asyncio.current_task()
+        try:
+            done, _ = await asyncio.wait(critical, return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:
+            if not self._signalled:
+                raise  # cancelled from outside: not ours to swallow
+            self._main.uncancel()
+            return 1 if self.fatal else 0
+        finally:
+            self._main = None
+        return self._critical_ended(done)
+
+    def _start_transient(self) -> list[asyncio.Task]:
         d = self.shell.daemon
         tasks = [
             asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
@@ -562,17 +590,36 @@ class Daemon:
             asyncio.create_task(self._checkpoint_loop(), name="checkpoint"),
             asyncio.create_task(self._lag_monitor(), name="lag"),
         ]
-        stop_wait = asyncio.create_task(self.stop_event.wait())
-        runs = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
-        tasks += [stop_wait, *runs]
-        stack.push_async_callback(_cancel, tasks)
-        done, _ = await asyncio.wait([stop_wait, *runs], return_when=asyncio.FIRST_COMPLETED)
+        for t in tasks:
+            t.add_done_callback(_log_transient_end)
+        return tasks
+
+    def _critical_ended(self, done: set[asyncio.Task]) -> int:
+        """A critical task ended: a source that failed is fatal (a bad recording's ``LocomonError``
+        goes up to the command's one-line message); the end of a recording flushes the chain."""
         for t in done:
-            if t is not stop_wait and t.exception() is not None:
-                raise t.exception()
+            exc = None if t.cancelled() else t.exception()
+            if isinstance(exc, LocomonError):
+                raise exc
+            if exc is not None:
+                self.fatal = f"{t.get_name()} failed ({type(exc).__name__}: {exc})"
+                log.critical("fatal: %s", self.fatal, exc_info=exc)
+                return 1
+        if self.fatal:
+            log.critical("fatal: %s; stopping", self.fatal)
+            return 1
         if self.sources and all(s.done for s in self.sources):  # the end of the recording
             self.pipeline.flush()
-        return 1 if self.fatal else 0
+        return 0
+
+    def _on_signal(self, name: str) -> None:
+        """SIGTERM/SIGINT: cancel the main task while it serves; once (a second signal during the
+        shutdown is ignored, so it cannot cut the last checkpoint short)."""
+        if self._main is None or self._signalled:
+            return
+        self._signalled = True
+        log.info("%s: stopping", name)
+        self._main.cancel()
 
     async def _last_publication(self) -> None:
         """At exit, after the sources are closed: the last estimates and health."""
@@ -593,6 +640,12 @@ class Daemon:
     def _stopped(self) -> None:
         self.notifier.close()
         log.info("stopped")
+
+
+def _log_transient_end(task: asyncio.Task) -> None:
+    """A transient task that ended by an error (its own loop logs and goes on; this is the rest)."""
+    if not task.cancelled() and task.exception() is not None:
+        log.error("task %s ended: %s", task.get_name(), task.exception(), exc_info=task.exception())
 
 
 async def _cancel(tasks: list[asyncio.Task]) -> None:
