@@ -3,29 +3,101 @@ query, the depot's outbox acknowledgement, and the cab's and depot's alarm ackno
 close.
 
 Zenoh calls these on its own threads; :class:`~locomon_edge.shell.zenoh_link.ZenohLink` hands
-them to the event loop first. The two queries read SQLite, so they are answered on the loop's
-default executor, never on the loop thread; the commands are small and change the alarm book,
-so they run on the loop thread. A malformed query gets an error reply, a malformed command a
-warning: neither can stop the daemon."""
+them to the event loop first. The two queries read SQLite, so they are answered on a
+:class:`QueryExecutor` (two worker threads and a bounded backlog, owned by the daemon), never on
+the loop thread; a query that finds the backlog full gets an error reply at once and is counted
+(``zenoh.queries_refused`` in health), so a flood of queries cannot pile up threads or memory.
+The commands are small and change the alarm book, so they run on the loop thread. A malformed
+query gets an error reply, a malformed command a warning: neither can stop the daemon. Each
+query is dropped (its final reply sent) when its ``with query:`` block ends."""
 
 from __future__ import annotations
 
-import asyncio
 import json
 import logging
+import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 from .. import protocol
 
 log = logging.getLogger("locomon_edge.daemon")
 
 
+QUERY_WORKERS = 2  # threads answering queries (SQLite reads)
+QUERY_BACKLOG = 8  # queries waiting for a worker beyond those being answered; more are refused
+
+
+class QueryExecutor:
+    """A ``ThreadPoolExecutor(max_workers=QUERY_WORKERS)`` whose backlog is bounded: at most
+    ``workers + backlog`` queries are queued or being answered, and :meth:`submit` refuses (and
+    counts in :attr:`refused`) the one beyond. A context manager: leaving it cancels the queries
+    still waiting (each is dropped, so the asker gets its final reply) and waits for those being
+    answered."""
+
+    def __init__(self, workers: int = QUERY_WORKERS, backlog: int = QUERY_BACKLOG):
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="zenoh-query")
+        self._slots = threading.BoundedSemaphore(workers + backlog)
+        self.refused = 0  # loop thread only
+
+    def submit(self, answer, query) -> bool:
+        """Run ``answer(query)`` on a worker; False (refused, counted) when the backlog is full or
+        the executor is shut down. Called on the loop thread."""
+        if not self._slots.acquire(blocking=False):
+            self.refused += 1
+            return False
+        try:
+            fut = self._pool.submit(answer, query)
+        except RuntimeError:  # shut down: the daemon is stopping
+            self._slots.release()
+            self.refused += 1
+            return False
+        fut.add_done_callback(lambda f: self._done(f, query))
+        return True
+
+    def _done(self, fut: Future, query) -> None:
+        self._slots.release()
+        if fut.cancelled():  # never answered (shutdown): end it so the asker is not left waiting
+            _drop(query)
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> QueryExecutor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+
+def _drop(query) -> None:
+    try:
+        query.drop()
+    except Exception as e:  # noqa: BLE001 - the session may be gone at shutdown
+        log.debug("dropping a query failed: %s", e)
+
+
+def _reply_err(query, text: str) -> None:
+    try:
+        query.reply_err(text.encode())
+    except Exception as e:  # noqa: BLE001 - the asker may be gone
+        log.debug("error reply %r failed: %s", text, e)
+
+
+def _refuse(query, what: str) -> None:
+    """The error reply of a query the executor refused (loop thread; a reply does not block)."""
+    with query:
+        _reply_err(query, f"{what} query refused: daemon busy, ask again")
+
+
 class ZenohHandlers:
     """What the daemon answers on Zenoh (see the module docstring). ``daemon`` gives the outbox,
-    the link, the envelope, the processing and the alarm publication."""
+    the link, the envelope, the processing and the alarm publication; ``queries`` answers the
+    queries off the loop thread."""
 
-    def __init__(self, daemon):
+    def __init__(self, daemon, queries: QueryExecutor):
         self.daemon = daemon
+        self.queries = queries
 
     def declare(self, link) -> None:
         """Declare every queryable and subscriber on ``link``."""
@@ -37,46 +109,40 @@ class ZenohHandlers:
 
     # -- queries (answered off the loop thread) ------------------------------------------------
     def on_outbox_query(self, query) -> None:
-        asyncio.get_running_loop().run_in_executor(None, self.answer_outbox, query)
+        if not self.queries.submit(self.answer_outbox, query):
+            _refuse(query, "outbox")
 
     def answer_outbox(self, query) -> None:
         d = self.daemon
-        try:
-            params = query.parameters
-            frm = int(params.get("from") or 0)
-            limit = int(params.get("limit") or d.shell.outbox.page_size)
-            kinds = tuple(k for k in (params.get("kind") or "").split(",") if k) or None
-            page = d.outbox.read_page(frm, limit, kinds)
-            query.reply(d.link.key(protocol.OUTBOX),
-                        json.dumps(d.envelope(protocol.PAYLOAD_OUTBOX_PAGE, **page), separators=(",", ":")).encode())
-        except Exception as e:  # noqa: BLE001 - a bad query gets an error reply, never a crash
+        with query:
             try:
-                query.reply_err(f"bad outbox query: {e}".encode())
-            except Exception:  # noqa: BLE001
-                pass
-        finally:
-            query.drop()
+                params = query.parameters
+                frm = int(params.get("from") or 0)
+                limit = int(params.get("limit") or d.shell.outbox.page_size)
+                kinds = tuple(k for k in (params.get("kind") or "").split(",") if k) or None
+                page = d.outbox.read_page(frm, limit, kinds)
+                query.reply(d.link.key(protocol.OUTBOX),
+                            json.dumps(d.envelope(protocol.PAYLOAD_OUTBOX_PAGE, **page), separators=(",", ":")).encode())
+            except Exception as e:  # noqa: BLE001 - a bad query gets an error reply, never a crash
+                _reply_err(query, f"bad outbox query: {e}")
 
     def on_raw_query(self, query) -> None:
-        asyncio.get_running_loop().run_in_executor(None, self.answer_raw, query)
+        if not self.queries.submit(self.answer_raw, query):
+            _refuse(query, "raw window")
 
     def answer_raw(self, query) -> None:
         d = self.daemon
-        try:
-            seq = int(str(query.key_expr).rsplit("/", 1)[-1])
-            got = d.outbox.read_raw_window(seq)
-            if got is None:
-                query.reply_err(f"no raw window for alarm {seq}".encode())
-            else:
-                meta, data = got
-                query.reply(d.link.key(protocol.raw_suffix(seq)), data, attachment=json.dumps(meta).encode())
-        except Exception as e:  # noqa: BLE001
+        with query:
             try:
-                query.reply_err(f"bad raw query: {e}".encode())
-            except Exception:  # noqa: BLE001
-                pass
-        finally:
-            query.drop()
+                seq = int(str(query.key_expr).rsplit("/", 1)[-1])
+                got = d.outbox.read_raw_window(seq)
+                if got is None:
+                    query.reply_err(f"no raw window for alarm {seq}".encode())
+                else:
+                    meta, data = got
+                    query.reply(d.link.key(protocol.raw_suffix(seq)), data, attachment=json.dumps(meta).encode())
+            except Exception as e:  # noqa: BLE001
+                _reply_err(query, f"bad raw query: {e}")
 
     # -- commands (on the loop thread) ------------------------------------------------------------
     def on_outbox_ack(self, sample) -> None:

@@ -28,7 +28,7 @@ from ..pipeline.raw_ring import RawRing
 from ..protocol import estimate_dict, implausible_frames
 from ..ticks import TickBlock
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
-from .handlers import ZenohHandlers
+from .handlers import QueryExecutor, ZenohHandlers
 from .memory import drop_clean_library_pages
 from .outbox import Outbox
 from .sdnotify import Notifier
@@ -80,6 +80,7 @@ class Daemon:
         self.source_kind = "replay" if opts.replay else "socketcan"
         self.link = None
         self.outbox = None
+        self.queries: QueryExecutor | None = None  # answers the Zenoh queries (outbox pages, raw windows)
         self.fatal: str | None = None
         self.processing_errors = 0
         self.consecutive_errors = 0
@@ -426,7 +427,8 @@ class Daemon:
             "processing_errors": self.processing_errors,
             "sensors": self.processing.sensor_states(),
             "outbox": self.outbox.stats() if self.outbox else None,
-            "zenoh": {"puts": self.link.puts, "put_errors": self.link.put_errors} if self.link else None,
+            "zenoh": {"puts": self.link.puts, "put_errors": self.link.put_errors,
+                      "queries_refused": self.queries.refused if self.queries else 0} if self.link else None,
             "checkpoint": {"last_utc": self.last_checkpoint_utc, **self.restore_info},
         }
         for s in self.sources:
@@ -546,7 +548,8 @@ class Daemon:
         stack.push_async_callback(self._last_checkpoint)  # needs the chain and the outbox, not the link
         conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
         self.link = stack.enter_context(ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop))
-        ZenohHandlers(self).declare(self.link)
+        self.queries = stack.enter_context(QueryExecutor())  # shut down before the link closes
+        ZenohHandlers(self, self.queries).declare(self.link)
         stack.push_async_callback(self._last_publication)
         self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
         self.sources = self._make_sources()
