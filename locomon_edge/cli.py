@@ -12,14 +12,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 
-# The core's small matrix products must not wake a BLAS thread pool: on a loaded 2-core box
-# OpenBLAS's threads stalled them 10x (62 us a tick against 4.6 us single-threaded). Set before
-# numpy is first imported; an explicit setting in the environment wins.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from .shell.process import pin_blas_threads
+
+pin_blas_threads()  # one BLAS thread, before numpy is first imported (shell/process.py)
 
 from . import __version__
 from .errors import LocomonError

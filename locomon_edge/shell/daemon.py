@@ -28,27 +28,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
 
 
-def keep_scipy_out() -> bool:
-    """numba imports ``scipy.linalg`` at its first compile or cache load when scipy is installed
-    (for ``np.linalg``/``np.dot`` inside kernels, which the package has none of); in the daemon that
-    costs ~17 MiB of RSS and ~0.3 s of start. scipy is a tools/test extra, absent on the vehicle;
-    this makes a dev install behave the same. Only in a fresh process (numba not yet imported, so
-    in-process callers such as tests keep scipy) and unless ``LOCOMON_ALLOW_SCIPY`` is set.
-    A kernel that did need BLAS would then fail to compile with numba's clear error, never run wrong."""
-    import os
-    import sys
-
-    if "numba" in sys.modules or "scipy" in sys.modules or os.environ.get("LOCOMON_ALLOW_SCIPY"):
-        return False
-    sys.modules["scipy"] = None  # import scipy -> ImportError
-    return True
-
-
 def main(args) -> int:
     import asyncio
     import logging
 
-    keep_scipy_out()
+    from .process import keep_scipy_out
+
+    keep_scipy_out()  # before numba is imported (shell/process.py)
 
     from .. import _numba_cache
 

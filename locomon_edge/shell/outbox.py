@@ -32,11 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .memory import write_npy
+from .process import malloc_trim
 
 log = logging.getLogger(__name__)
 
 SEQ_BLOCK = 1000
+CHUNK_BYTES = 1 << 18  # 256 KiB per write of a raw window's arrays
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS records (
     seq INTEGER PRIMARY KEY, kind TEXT NOT NULL, key TEXT NOT NULL, created_utc REAL NOT NULL,
@@ -47,6 +48,25 @@ CREATE TABLE IF NOT EXISTS raw_windows (
     meta TEXT NOT NULL, data BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
 """
+
+
+def write_npy(f, a) -> None:
+    """Write ``a`` (no object dtype) to the binary file-like ``f`` as ``.npy`` (``numpy.lib.format``,
+    version 1.0 header: what ``np.save`` writes and ``np.load`` reads), straight from the array's
+    own buffer in ``CHUNK_BYTES`` slices. ``numpy.lib.format.write_array`` copies a whole array (up
+    to 16 MiB) into a temporary ``bytes`` first when the target is not a real file, and a zip member
+    is not; a raw window is 30 s of every channel's int16 counts and the sample index, and alarms
+    raised together are captured together. A non-contiguous array is made contiguous first."""
+    a = np.asanyarray(a)
+    if a.dtype.hasobject:
+        raise ValueError(f"cannot store an array of dtype {a.dtype} without pickling")
+    if not (a.flags.c_contiguous or a.flags.f_contiguous):
+        a = np.ascontiguousarray(a)
+    np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(a))
+    order = "C" if a.flags.c_contiguous else "F"  # the header says fortran_order for the latter
+    flat = memoryview(a.reshape(-1, order=order)).cast("B")
+    for i in range(0, len(flat), CHUNK_BYTES):
+        f.write(flat[i : i + CHUNK_BYTES])
 
 
 def npz_bytes(arrays: dict) -> memoryview:
@@ -64,26 +84,8 @@ def npz_bytes(arrays: dict) -> memoryview:
                 member = zipfile.ZipInfo(member, date_time=time.localtime()[:6])
                 member.compress_type = zipfile.ZIP_STORED
             with zf.open(member, "w", force_zip64=True) as f:
-                write_npy(f, a)  # from the array's buffer in slices, no whole copy (shell/memory.py)
+                write_npy(f, a)  # from the array's buffer in slices, no whole copy
     return buf.getbuffer().toreadonly()  # the archive itself, not a copy (sqlite takes it as a BLOB)
-
-
-def _malloc_trim() -> None:
-    """Hand freed heap memory back to the OS (glibc): a raw window's npz compression on the writer
-    thread left ~19 MiB resident in that thread's malloc arena after it was freed."""
-    global _TRIM
-    if _TRIM is None:
-        try:
-            import ctypes
-
-            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
-        except (OSError, AttributeError):  # not glibc
-            _TRIM = False
-    if _TRIM:
-        _TRIM(0)
-
-
-_TRIM = None
 
 
 def _insert_raw(con: sqlite3.Connection, fields, blob: memoryview) -> None:
@@ -254,7 +256,7 @@ class Outbox:
                         con.execute("PRAGMA shrink_memory")
                     except sqlite3.Error:
                         pass
-                    _malloc_trim()  # the compression's buffers, freed, would stay resident in this thread's arena
+                    malloc_trim()  # the compression's buffers, freed, would stay resident in this thread's arena
                     self._raw_done += n_raw
                 for w in waiters:
                     w.set()

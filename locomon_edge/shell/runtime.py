@@ -7,7 +7,6 @@ import contextlib
 import copy
 import ctypes
 import ctypes.util
-import gc
 import json
 import logging
 import os
@@ -29,8 +28,8 @@ from ..protocol import estimate_dict, implausible_frames
 from ..ticks import TickBlock
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
 from .handlers import QueryExecutor, ZenohHandlers
-from .memory import drop_clean_library_pages
 from .outbox import Outbox
+from .process import drop_clean_library_pages, freeze_start_up_objects
 from .sdnotify import Notifier
 from .sources import FrameSource, opened
 
@@ -526,9 +525,8 @@ class Daemon:
         self.build()
         warm = self._warm_up()
         log.info("kernels ready in %.2f s", warm)
-        gc.collect()
-        gc.freeze()  # numba's ~100k start-up objects out of the collector: no 50-ms gen-2 passes on the 1 kHz path
-        # LLVM's code pages (66 MiB) are needed only to compile or load kernels: out of RSS now (shell/memory.py)
+        freeze_start_up_objects()  # numba's start-up objects out of the collector, before the 1 kHz path
+        # LLVM's code pages are needed only to compile or load kernels: out of RSS now (shell/process.py)
         log.info("%.0f MiB of LLVM code unmapped after warm-up", drop_clean_library_pages() / 2**20)
         self._restore()
 

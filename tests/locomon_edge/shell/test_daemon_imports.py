@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[3]
 
 DRIVER = r"""
 import sys
-from locomon_edge.shell.daemon import keep_scipy_out
+from locomon_edge.shell.process import keep_scipy_out
 assert keep_scipy_out()
 from locomon_edge.config import load_config
 from locomon_edge.frames import load_codec
@@ -44,9 +44,22 @@ def test_daemon_process_runs_without_scipy_and_cantools(tmp_path):
 
 
 def test_keep_scipy_out_leaves_a_process_that_already_has_numba_alone():
-    from locomon_edge.shell.daemon import keep_scipy_out
+    from locomon_edge.shell.process import keep_scipy_out
 
     import numba  # noqa: F401  (as in any test session)
 
     assert keep_scipy_out() is False
     assert sys.modules.get("scipy", 1) is not None
+
+
+def test_the_cli_pins_blas_to_one_thread_before_numpy_is_imported():
+    """``import locomon_edge.cli`` sets the BLAS thread variables (unless set) and loads no numpy."""
+    import os
+
+    code = ("import os, sys; import locomon_edge.cli; "
+            "print('numpy' in sys.modules, os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])")
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["MKL_NUM_THREADS"] = "3"  # an explicit setting wins
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["False", "1", "3"], out.stdout

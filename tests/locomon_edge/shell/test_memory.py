@@ -6,8 +6,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from locomon_edge.shell.memory import write_npy
-from locomon_edge.shell.outbox import npz_bytes
+from locomon_edge.shell.outbox import npz_bytes, write_npy
 
 
 def _arrays():
@@ -74,7 +73,7 @@ def test_llvm_code_pages_leave_rss_and_kernels_still_work():
     from numba import njit
 
     from locomon_edge.estimation import RecursiveLeastSquares
-    from locomon_edge.shell.memory import drop_clean_library_pages
+    from locomon_edge.shell.process import drop_clean_library_pages
 
     rng = np.random.default_rng(0)
     X, Y = rng.standard_normal((50, 4)), rng.standard_normal(50)
