@@ -327,6 +327,16 @@ class Outbox:
         nxt = rows[-1][0] + 1 if rows else int(from_seq)
         return {"records": recs, "next": nxt, "more": more}
 
+    def records(self, kinds: tuple[str, ...] | None = None):
+        """Every record (of ``kinds``) in sequence order, read page by page (:meth:`read_page`)."""
+        frm = 0
+        while True:
+            page = self.read_page(frm, None, kinds)
+            yield from page["records"]
+            if not page["more"]:
+                return
+            frm = page["next"]
+
     def last_payload(self, kind: str) -> dict | None:
         """The payload of the newest record of ``kind`` (None if there is none)."""
         row = self._reader().execute(

@@ -95,6 +95,8 @@ class Daemon:
         # the recording a replay plays (see replay_identity): a checkpoint of it resumes after its sample
         self._replay_id = None
         self.pipeline: FramePipeline | None = None  # built by build()
+        self.raw: RawRing | None = None  # the last seconds of samples, for raw windows (build())
+        self._scale: np.ndarray | None = None  # m/s^2 per count of every channel (build())
         self.t_start = time.monotonic()
         self._clock_sync: bool | None = False
         self._loop_lag = 0.0
@@ -107,12 +109,18 @@ class Daemon:
         cfg, d = self.cfg, self.shell.daemon
         self.pipeline = FramePipeline(self._new_processing(), build.assembler(cfg), build.grid(cfg),
                                       on_block=self._on_block, on_diagnosis=self._on_diagnosis)
-        self.assembler = self.pipeline.assembler
-        self.grid = self.pipeline.grid
-        self.codec = self.assembler.codec
-        self.n_channels = self.assembler.n_channels
-        self._scale = np.concatenate([self.codec.layouts[b.name].scale for b in self.vehicle.bogies])
+        self._scale = np.concatenate([self.assembler.codec.layouts[b.name].scale for b in self.vehicle.bogies])
         self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate), self._scale)
+
+    @property
+    def assembler(self):
+        """The pipeline's tick assembler."""
+        return self.pipeline.assembler
+
+    @property
+    def n_channels(self) -> int:
+        """Acceleration channels of every bogie, the columns of a tick block."""
+        return self.assembler.n_channels
 
     def _new_processing(self) -> Processing:
         factory = self.opts.core_factory
@@ -149,19 +157,10 @@ class Daemon:
         return time.perf_counter() - t0
 
     def _restore(self) -> None:
-        state_dir = self.shell.daemon.state_dir
-        if self.opts.fresh:
-            self.restore_info = {"restored": False, "reason": "--fresh"}
-            return
-        try:
-            got = read_checkpoint(state_dir)
-        except ValueError as e:
-            self.restore_info = {"restored": False, "reason": str(e)}
-            log.warning("starting fresh: %s", e)
-            return
+        """Load the checkpoint into the chain if it fits this config and core; else start fresh
+        and say why (``restore_info``, in health)."""
+        got = self._read_checkpoint()
         if got is None:
-            self.restore_info = {"restored": False, "reason": "no checkpoint"}
-            log.info("starting fresh: no checkpoint in %s", state_dir)
             return
         state, meta = got
         why = restore_decision(meta, self.cfg.config_hash)
@@ -179,6 +178,24 @@ class Daemon:
         else:
             self.restore_info = {"restored": False, "reason": why}
             log.warning("starting fresh: %s", why)
+
+    def _read_checkpoint(self) -> tuple[dict, dict] | None:
+        """(state, meta) of the checkpoint in the state directory; None (and why in
+        ``restore_info``) for ``--fresh``, no checkpoint or one that cannot be read."""
+        state_dir = self.shell.daemon.state_dir
+        if self.opts.fresh:
+            self.restore_info = {"restored": False, "reason": "--fresh"}
+            return None
+        try:
+            got = read_checkpoint(state_dir)
+        except ValueError as e:
+            self.restore_info = {"restored": False, "reason": str(e)}
+            log.warning("starting fresh: %s", e)
+            return None
+        if got is None:
+            self.restore_info = {"restored": False, "reason": "no checkpoint"}
+            log.info("starting fresh: no checkpoint in %s", state_dir)
+        return got
 
     @staticmethod
     def replay_identity(path) -> dict:
@@ -207,36 +224,38 @@ class Daemon:
         from ..diagnosis.alarms import Alarm
 
         n0 = book.next_sequence
-        frm, applied = 0, 0
-        while True:
-            page = self.outbox.read_page(frm, None, (protocol.KIND_ALARM,))
-            for rec in page["records"]:
-                ev = (rec.get("payload") or {}).get("event") or {}
-                seq = int(ev.get("sequence") or 0)
-                if seq < n0 or not ev.get("alarm"):
-                    continue
-                try:
-                    alarm = Alarm.from_dict(ev["alarm"])
-                except (KeyError, TypeError, ValueError) as e:
-                    log.warning("outbox alarm record %s not applied: %s", rec.get("seq"), e)
-                    continue
-                book.alarms[alarm.id] = alarm
-                book.next_sequence = max(book.next_sequence, seq + 1)
-                applied += 1
-                resume_after = self.pipeline.resume_after
-                if ev.get("event") == "raised" and resume_after is not None:
-                    d = self.shell.daemon
-                    first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
-                    last = first + int(d.raw_window_s * self.rate) - 1
-                    if last > resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
-                        self._pending_raw.append((int(rec["seq"]), first, last))
-            if not page["more"]:
-                break
-            frm = page["next"]
+        applied = 0
+        for rec in self.outbox.records((protocol.KIND_ALARM,)):
+            ev = (rec.get("payload") or {}).get("event") or {}
+            seq = int(ev.get("sequence") or 0)
+            if seq < n0 or not ev.get("alarm"):
+                continue
+            try:
+                alarm = Alarm.from_dict(ev["alarm"])
+            except (KeyError, TypeError, ValueError) as e:
+                log.warning("outbox alarm record %s not applied: %s", rec.get("seq"), e)
+                continue
+            book.alarms[alarm.id] = alarm
+            book.next_sequence = max(book.next_sequence, seq + 1)
+            applied += 1
+            if ev.get("event") == "raised":
+                self._recapture_if_lost(int(rec["seq"]), alarm)
         if applied:
             log.info("%d alarm events newer than the %s applied from the outbox", applied,
                      "checkpoint" if self.restore_info.get("restored") else "(missing) checkpoint")
         return applied
+
+    def _recapture_if_lost(self, seq: int, alarm) -> None:
+        """A resumed replay plays again the samples after the checkpoint: the raw window of alarm
+        record ``seq`` is captured again if the cut lost it and it reaches past the checkpoint."""
+        resume_after = self.pipeline.resume_after
+        if resume_after is None:
+            return
+        d = self.shell.daemon
+        first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
+        last = first + int(d.raw_window_s * self.rate) - 1
+        if last > resume_after and self.outbox.read_raw_window(seq) is None:
+            self._pending_raw.append((seq, first, last))
 
     def _resume_alarm_numbering(self) -> None:
         """Alarm ids and event sequence numbers never repeat on a vehicle: after a power cut the
@@ -402,9 +421,7 @@ class Daemon:
         dt = max(now - self._health_t, 1e-6)
         cpu = os.times()
         cpu_s = cpu.user + cpu.system
-        lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(0)
-        lat_last = np.array(self._latencies_last) * 1e3 if self._latencies_last else np.zeros(0)
-        self._latencies, self._latencies_last = [], []
+        lat, lat_last = self._take_latencies()
         body = {
             "uptime_s": round(now - self.t_start, 3),
             "utc": time.time(),
@@ -415,9 +432,9 @@ class Daemon:
             "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
             # per block since the last heartbeat: its earliest frame's arrival (replay: due time; bus:
             # socket first seen readable) to the core state that includes it (the block's worst frame)
-            "latency_ms": _stats_ms(lat),
-            # the same from the arrival of the block's last tick (the figure before 2026-12-13)
-            "latency_last_sample_ms": _stats_ms(lat_last),
+            "latency_ms": lat,
+            # the same from the arrival of the block's last tick
+            "latency_last_sample_ms": lat_last,
             "loop_lag_ms": round(self._loop_lag * 1e3, 3),
             "assembler": self.assembler.health(),
             "implausible_frames": implausible_frames(self.processing.core),
@@ -436,6 +453,14 @@ class Daemon:
         self._health_t = now
         self._health_cpu = cpu_s
         return self.envelope(protocol.PAYLOAD_HEALTH, **body)
+
+    def _take_latencies(self) -> tuple[dict, dict]:
+        """The block latencies since the last heartbeat, from the earliest and from the last frame
+        (p50, p99, max, n in ms); the lists start again empty."""
+        lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(0)
+        lat_last = np.array(self._latencies_last) * 1e3 if self._latencies_last else np.zeros(0)
+        self._latencies, self._latencies_last = [], []
+        return _stats_ms(lat), _stats_ms(lat_last)
 
     async def _every(self, period_s: float, fn, first_delay: float | None = None) -> None:
         await asyncio.sleep(period_s if first_delay is None else first_delay)
