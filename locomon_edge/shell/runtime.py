@@ -573,7 +573,7 @@ class Daemon:
         self.link = stack.enter_context(ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop))
         self.queries = stack.enter_context(QueryExecutor())  # shut down before the link closes
         ZenohHandlers(self, self.queries).declare(self.link)
-        stack.push_async_callback(self._last_publication)
+        stack.callback(self._last_publication)
         self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
         self.sources = self._make_sources()
         for src in self.sources:
@@ -647,7 +647,7 @@ class Daemon:
         log.info("%s: stopping", name)
         self._main.cancel()
 
-    async def _last_publication(self) -> None:
+    def _last_publication(self) -> None:
         """At exit, after the sources are closed: the last estimates and health."""
         try:
             self.publish_estimates()
