@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import copy
 import ctypes
 import ctypes.util
-import gc
 import json
 import logging
 import os
@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, protocol
+from ..errors import LocomonError
 from ..pipeline import build
 from ..pipeline.driver import FramePipeline
 from ..pipeline.processing import Processing
@@ -26,11 +27,11 @@ from ..pipeline.raw_ring import RawRing
 from ..protocol import estimate_dict, implausible_frames
 from ..ticks import TickBlock
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
-from .handlers import ZenohHandlers
-from .memory import drop_clean_library_pages
+from .handlers import QueryExecutor, ZenohHandlers
 from .outbox import Outbox
+from .process import drop_clean_library_pages, freeze_start_up_objects
 from .sdnotify import Notifier
-from .sources import FrameSource
+from .sources import FrameSource, opened
 
 log = logging.getLogger("locomon_edge.daemon")
 ALARM_PERSIST_TIMEOUT_S = 0.5  # longest an alarm event waits for the outbox's commit before it is published
@@ -70,12 +71,15 @@ class Daemon:
         self.vehicle = cfg.vehicle
         self.vid = cfg.vehicle.id
         self.rate = float(cfg.can.sample_rate_hz)
-        self.stop_event = asyncio.Event()  # set by SIGTERM/SIGINT, or when processing keeps failing
+        self.processing_failed = asyncio.Event()  # set when processing keeps failing (a critical end)
+        self._main: asyncio.Task | None = None  # the task serving (run): what SIGTERM/SIGINT cancels
+        self._signalled = False
         self.notifier = Notifier.from_env()
         self.sources: list[FrameSource] = []  # built in run(): the buses, or the recording replayed
         self.source_kind = "replay" if opts.replay else "socketcan"
         self.link = None
         self.outbox = None
+        self.queries: QueryExecutor | None = None  # answers the Zenoh queries (outbox pages, raw windows)
         self.fatal: str | None = None
         self.processing_errors = 0
         self.consecutive_errors = 0
@@ -91,6 +95,8 @@ class Daemon:
         # the recording a replay plays (see replay_identity): a checkpoint of it resumes after its sample
         self._replay_id = None
         self.pipeline: FramePipeline | None = None  # built by build()
+        self.raw: RawRing | None = None  # the last seconds of samples, for raw windows (build())
+        self._scale: np.ndarray | None = None  # m/s^2 per count of every channel (build())
         self.t_start = time.monotonic()
         self._clock_sync: bool | None = False
         self._loop_lag = 0.0
@@ -103,12 +109,18 @@ class Daemon:
         cfg, d = self.cfg, self.shell.daemon
         self.pipeline = FramePipeline(self._new_processing(), build.assembler(cfg), build.grid(cfg),
                                       on_block=self._on_block, on_diagnosis=self._on_diagnosis)
-        self.assembler = self.pipeline.assembler
-        self.grid = self.pipeline.grid
-        self.codec = self.assembler.codec
-        self.n_channels = self.assembler.n_channels
-        self._scale = np.concatenate([self.codec.layouts[b.name].scale for b in self.vehicle.bogies])
+        self._scale = np.concatenate([self.assembler.codec.layouts[b.name].scale for b in self.vehicle.bogies])
         self.raw = RawRing(self.n_channels, int((d.raw_window_s + 5) * self.rate), self._scale)
+
+    @property
+    def assembler(self):
+        """The pipeline's tick assembler."""
+        return self.pipeline.assembler
+
+    @property
+    def n_channels(self) -> int:
+        """Acceleration channels of every bogie, the columns of a tick block."""
+        return self.assembler.n_channels
 
     def _new_processing(self) -> Processing:
         factory = self.opts.core_factory
@@ -145,19 +157,10 @@ class Daemon:
         return time.perf_counter() - t0
 
     def _restore(self) -> None:
-        state_dir = self.shell.daemon.state_dir
-        if self.opts.fresh:
-            self.restore_info = {"restored": False, "reason": "--fresh"}
-            return
-        try:
-            got = read_checkpoint(state_dir)
-        except ValueError as e:
-            self.restore_info = {"restored": False, "reason": str(e)}
-            log.warning("starting fresh: %s", e)
-            return
+        """Load the checkpoint into the chain if it fits this config and core; else start fresh
+        and say why (``restore_info``, in health)."""
+        got = self._read_checkpoint()
         if got is None:
-            self.restore_info = {"restored": False, "reason": "no checkpoint"}
-            log.info("starting fresh: no checkpoint in %s", state_dir)
             return
         state, meta = got
         why = restore_decision(meta, self.cfg.config_hash)
@@ -175,6 +178,24 @@ class Daemon:
         else:
             self.restore_info = {"restored": False, "reason": why}
             log.warning("starting fresh: %s", why)
+
+    def _read_checkpoint(self) -> tuple[dict, dict] | None:
+        """(state, meta) of the checkpoint in the state directory; None (and why in
+        ``restore_info``) for ``--fresh``, no checkpoint or one that cannot be read."""
+        state_dir = self.shell.daemon.state_dir
+        if self.opts.fresh:
+            self.restore_info = {"restored": False, "reason": "--fresh"}
+            return None
+        try:
+            got = read_checkpoint(state_dir)
+        except ValueError as e:
+            self.restore_info = {"restored": False, "reason": str(e)}
+            log.warning("starting fresh: %s", e)
+            return None
+        if got is None:
+            self.restore_info = {"restored": False, "reason": "no checkpoint"}
+            log.info("starting fresh: no checkpoint in %s", state_dir)
+        return got
 
     @staticmethod
     def replay_identity(path) -> dict:
@@ -203,36 +224,38 @@ class Daemon:
         from ..diagnosis.alarms import Alarm
 
         n0 = book.next_sequence
-        frm, applied = 0, 0
-        while True:
-            page = self.outbox.read_page(frm, None, (protocol.KIND_ALARM,))
-            for rec in page["records"]:
-                ev = (rec.get("payload") or {}).get("event") or {}
-                seq = int(ev.get("sequence") or 0)
-                if seq < n0 or not ev.get("alarm"):
-                    continue
-                try:
-                    alarm = Alarm.from_dict(ev["alarm"])
-                except (KeyError, TypeError, ValueError) as e:
-                    log.warning("outbox alarm record %s not applied: %s", rec.get("seq"), e)
-                    continue
-                book.alarms[alarm.id] = alarm
-                book.next_sequence = max(book.next_sequence, seq + 1)
-                applied += 1
-                resume_after = self.pipeline.resume_after
-                if ev.get("event") == "raised" and resume_after is not None:
-                    d = self.shell.daemon
-                    first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
-                    last = first + int(d.raw_window_s * self.rate) - 1
-                    if last > resume_after and self.outbox.read_raw_window(int(rec["seq"])) is None:
-                        self._pending_raw.append((int(rec["seq"]), first, last))
-            if not page["more"]:
-                break
-            frm = page["next"]
+        applied = 0
+        for rec in self.outbox.records((protocol.KIND_ALARM,)):
+            ev = (rec.get("payload") or {}).get("event") or {}
+            seq = int(ev.get("sequence") or 0)
+            if seq < n0 or not ev.get("alarm"):
+                continue
+            try:
+                alarm = Alarm.from_dict(ev["alarm"])
+            except (KeyError, TypeError, ValueError) as e:
+                log.warning("outbox alarm record %s not applied: %s", rec.get("seq"), e)
+                continue
+            book.alarms[alarm.id] = alarm
+            book.next_sequence = max(book.next_sequence, seq + 1)
+            applied += 1
+            if ev.get("event") == "raised":
+                self._recapture_if_lost(int(rec["seq"]), alarm)
         if applied:
             log.info("%d alarm events newer than the %s applied from the outbox", applied,
                      "checkpoint" if self.restore_info.get("restored") else "(missing) checkpoint")
         return applied
+
+    def _recapture_if_lost(self, seq: int, alarm) -> None:
+        """A resumed replay plays again the samples after the checkpoint: the raw window of alarm
+        record ``seq`` is captured again if the cut lost it and it reaches past the checkpoint."""
+        resume_after = self.pipeline.resume_after
+        if resume_after is None:
+            return
+        d = self.shell.daemon
+        first = int(alarm.last_seen.sample_index) - int(d.raw_pre_trigger_s * self.rate)
+        last = first + int(d.raw_window_s * self.rate) - 1
+        if last > resume_after and self.outbox.read_raw_window(seq) is None:
+            self._pending_raw.append((seq, first, last))
 
     def _resume_alarm_numbering(self) -> None:
         """Alarm ids and event sequence numbers never repeat on a vehicle: after a power cut the
@@ -280,7 +303,7 @@ class Daemon:
             log.exception("processing failed (%d in a row)", self.consecutive_errors)
             if self.consecutive_errors >= 50:
                 self.fatal = "processing keeps failing"
-                self.stop_event.set()
+                self.processing_failed.set()
 
     def _on_block(self, blk, first: int, last: int) -> None:
         """The pipeline stepped the core on ``blk`` (samples first..last): keep its samples for raw
@@ -398,9 +421,7 @@ class Daemon:
         dt = max(now - self._health_t, 1e-6)
         cpu = os.times()
         cpu_s = cpu.user + cpu.system
-        lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(0)
-        lat_last = np.array(self._latencies_last) * 1e3 if self._latencies_last else np.zeros(0)
-        self._latencies, self._latencies_last = [], []
+        lat, lat_last = self._take_latencies()
         body = {
             "uptime_s": round(now - self.t_start, 3),
             "utc": time.time(),
@@ -411,9 +432,9 @@ class Daemon:
             "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
             # per block since the last heartbeat: its earliest frame's arrival (replay: due time; bus:
             # socket first seen readable) to the core state that includes it (the block's worst frame)
-            "latency_ms": _stats_ms(lat),
-            # the same from the arrival of the block's last tick (the figure before 2026-12-13)
-            "latency_last_sample_ms": _stats_ms(lat_last),
+            "latency_ms": lat,
+            # the same from the arrival of the block's last tick
+            "latency_last_sample_ms": lat_last,
             "loop_lag_ms": round(self._loop_lag * 1e3, 3),
             "assembler": self.assembler.health(),
             "implausible_frames": implausible_frames(self.processing.core),
@@ -422,7 +443,8 @@ class Daemon:
             "processing_errors": self.processing_errors,
             "sensors": self.processing.sensor_states(),
             "outbox": self.outbox.stats() if self.outbox else None,
-            "zenoh": {"puts": self.link.puts, "put_errors": self.link.put_errors} if self.link else None,
+            "zenoh": {"puts": self.link.puts, "put_errors": self.link.put_errors,
+                      "queries_refused": self.queries.refused if self.queries else 0} if self.link else None,
             "checkpoint": {"last_utc": self.last_checkpoint_utc, **self.restore_info},
         }
         for s in self.sources:
@@ -431,6 +453,14 @@ class Daemon:
         self._health_t = now
         self._health_cpu = cpu_s
         return self.envelope(protocol.PAYLOAD_HEALTH, **body)
+
+    def _take_latencies(self) -> tuple[dict, dict]:
+        """The block latencies since the last heartbeat, from the earliest and from the last frame
+        (p50, p99, max, n in ms); the lists start again empty."""
+        lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(0)
+        lat_last = np.array(self._latencies_last) * 1e3 if self._latencies_last else np.zeros(0)
+        self._latencies, self._latencies_last = [], []
+        return _stats_ms(lat), _stats_ms(lat_last)
 
     async def _every(self, period_s: float, fn, first_delay: float | None = None) -> None:
         await asyncio.sleep(period_s if first_delay is None else first_delay)
@@ -493,9 +523,22 @@ class Daemon:
                 for i, b in enumerate(self.vehicle.bogies)]
 
     async def run(self) -> int:
-        from .zenoh_link import ZenohLink, zenoh_config
-
+        """Build, warm up and restore; open the outbox, the Zenoh link and the sources; serve until
+        SIGTERM/SIGINT, the end of a recording or a fatal error. Everything opened is released on
+        any exit path, newest first (one ``AsyncExitStack``): the tasks, the sources, the last
+        estimates and health, the link, the last checkpoint, the outbox."""
         loop = asyncio.get_running_loop()
+        self._start()
+        async with contextlib.AsyncExitStack() as stack:
+            try:
+                await self._open(stack, loop)
+                return await self._serve(stack)
+            finally:
+                self.notifier.stopping()  # before the stack releases anything
+
+    def _start(self) -> None:
+        """Everything before the first resource: the chain built, its kernels warm, the checkpoint
+        restored (no bus, session or outbox is open yet)."""
         self.t_start = time.monotonic()
         self._clock_sync = False if self.opts.replay else clock_synchronised()
         self.notifier.status("compiling")
@@ -507,71 +550,135 @@ class Daemon:
         self.build()
         warm = self._warm_up()
         log.info("kernels ready in %.2f s", warm)
-        gc.collect()
-        gc.freeze()  # numba's ~100k start-up objects out of the collector: no 50-ms gen-2 passes on the 1 kHz path
-        # LLVM's code pages (66 MiB) are needed only to compile or load kernels: out of RSS now (shell/memory.py)
+        freeze_start_up_objects()  # numba's start-up objects out of the collector, before the 1 kHz path
+        # LLVM's code pages are needed only to compile or load kernels: out of RSS now (shell/process.py)
         log.info("%.0f MiB of LLVM code unmapped after warm-up", drop_clean_library_pages() / 2**20)
         self._restore()
+
+    async def _open(self, stack: contextlib.AsyncExitStack, loop: asyncio.AbstractEventLoop) -> None:
+        """Open the resources in the order they depend on each other, each registered on ``stack``
+        so it is released in the reverse order."""
+        from .zenoh_link import ZenohLink, zenoh_config
+
         d, z = self.shell.daemon, self.shell.zenoh
+        stack.callback(self._stopped)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._on_signal, sig.name)
+            stack.callback(loop.remove_signal_handler, sig)
         d.state_dir.mkdir(parents=True, exist_ok=True)
-        self.outbox = Outbox(d.state_dir / self.shell.outbox.file, self.shell.outbox)
+        self.outbox = await stack.enter_async_context(Outbox(d.state_dir / self.shell.outbox.file, self.shell.outbox))
         self._resume_alarm_numbering()
-        tasks: list[asyncio.Task] = []
+        stack.push_async_callback(self._last_checkpoint)  # needs the chain and the outbox, not the link
+        conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
+        self.link = stack.enter_context(ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop))
+        self.queries = stack.enter_context(QueryExecutor())  # shut down before the link closes
+        ZenohHandlers(self, self.queries).declare(self.link)
+        stack.callback(self._last_publication)
+        self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
+        self.sources = self._make_sources()
+        for src in self.sources:
+            stack.enter_context(opened(src, loop))
+        self.notifier.ready(f"running ({self.source_kind})")
+        log.info("ready in %.2f s (vehicle %s, %s)", time.monotonic() - self.t_start, self.vid,
+                 ", ".join(s.describe() for s in self.sources))
+
+    async def _serve(self, stack: contextlib.AsyncExitStack) -> int:
+        """Run the task set until a signal cancels this (the main) task or a critical task ends.
+
+        *Critical*: each source's ``run`` and the processing path (``processing_failed``, set when
+        the core keeps failing). One that ends ends the daemon: normally at the end of a recording
+        (exit 0), with a fatal message and exit 1 when it failed. *Transient*: the watchdog, the
+        estimates, health and snapshot publication, the checkpoints and the loop-lag monitor; they
+        log their errors and go on. Both sets are cancelled first on the way out."""
+        transient = self._start_transient()
+        critical = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
+        critical.append(asyncio.create_task(self.processing_failed.wait(), name="processing"))
+        stack.push_async_callback(_cancel, transient + critical)
+        self._main = asyncio.current_task()
         try:
-            conf = zenoh_config(z.config_file, self.opts.listen, self.opts.connect)
-            self.link = ZenohLink(conf, f"{z.key_prefix}/{self.vid}", loop)
-            ZenohHandlers(self).declare(self.link)
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                loop.add_signal_handler(sig, self.stop_event.set)
-            self._health_t, self._health_cpu = time.monotonic(), sum(os.times()[:2])
-            self.sources = self._make_sources()
-            for src in self.sources:
-                src.open(loop)
-            self.notifier.ready(f"running ({self.source_kind})")
-            log.info("ready in %.2f s (vehicle %s, %s)", time.monotonic() - self.t_start, self.vid,
-                     ", ".join(s.describe() for s in self.sources))
-            tasks = [
-                asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
-                asyncio.create_task(self._every(d.publish_interval_ms / 1000, self.publish_estimates), name="estimates"),
-                asyncio.create_task(self._every(d.health_interval_ms / 1000, self._health_tick), name="health"),
-                asyncio.create_task(self._every(self.shell.outbox.snapshot_interval_s, self.snapshot), name="snapshot"),
-                asyncio.create_task(self._checkpoint_loop(), name="checkpoint"),
-                asyncio.create_task(self._lag_monitor(), name="lag"),
-            ]
-            stop_wait = asyncio.create_task(self.stop_event.wait())
-            runs = [asyncio.create_task(s.run(), name=f"source {s.describe()}") for s in self.sources]
-            tasks += runs
-            done, _ = await asyncio.wait([stop_wait, *runs], return_when=asyncio.FIRST_COMPLETED)
-            for t in done:
-                if t is not stop_wait and t.exception() is not None:
-                    raise t.exception()
-            if self.sources and all(s.done for s in self.sources):  # the end of the recording
-                self.pipeline.flush()
+            done, _ = await asyncio.wait(critical, return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:
+            if not self._signalled:
+                raise  # cancelled from outside: not ours to swallow
+            self._main.uncancel()
             return 1 if self.fatal else 0
         finally:
-            self.notifier.stopping()
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-            for s in self.sources:
-                s.close()
-            try:
-                if self.link is not None:
-                    self.publish_estimates()
-                    self.link.put(protocol.HEALTH, self.health())
-            except Exception:  # noqa: BLE001
-                log.exception("final publish failed")
-            try:
-                self._capture_raw(force=True)
-                await self.checkpoint()
-            except Exception:  # noqa: BLE001
-                log.exception("final checkpoint failed")
-            if self.outbox is not None:
-                await asyncio.to_thread(self.outbox.close)
-            if self.link is not None:
-                self.link.close()
-            self.notifier.close()
-            log.info("stopped")
+            self._main = None
+        return self._critical_ended(done)
+
+    def _start_transient(self) -> list[asyncio.Task]:
+        d = self.shell.daemon
+        tasks = [
+            asyncio.create_task(self.notifier.watchdog_loop(lambda: self.fatal is None), name="watchdog"),
+            asyncio.create_task(self._every(d.publish_interval_ms / 1000, self.publish_estimates), name="estimates"),
+            asyncio.create_task(self._every(d.health_interval_ms / 1000, self._health_tick), name="health"),
+            asyncio.create_task(self._every(self.shell.outbox.snapshot_interval_s, self.snapshot), name="snapshot"),
+            asyncio.create_task(self._checkpoint_loop(), name="checkpoint"),
+            asyncio.create_task(self._lag_monitor(), name="lag"),
+        ]
+        for t in tasks:
+            t.add_done_callback(_log_transient_end)
+        return tasks
+
+    def _critical_ended(self, done: set[asyncio.Task]) -> int:
+        """A critical task ended: a source that failed is fatal (a bad recording's ``LocomonError``
+        goes up to the command's one-line message); the end of a recording flushes the chain."""
+        for t in done:
+            exc = None if t.cancelled() else t.exception()
+            if isinstance(exc, LocomonError):
+                raise exc
+            if exc is not None:
+                self.fatal = f"{t.get_name()} failed ({type(exc).__name__}: {exc})"
+                log.critical("fatal: %s", self.fatal, exc_info=exc)
+                return 1
+        if self.fatal:
+            log.critical("fatal: %s; stopping", self.fatal)
+            return 1
+        if self.sources and all(s.done for s in self.sources):  # the end of the recording
+            self.pipeline.flush()
+        return 0
+
+    def _on_signal(self, name: str) -> None:
+        """SIGTERM/SIGINT: cancel the main task while it serves; once (a second signal during the
+        shutdown is ignored, so it cannot cut the last checkpoint short)."""
+        if self._main is None or self._signalled:
+            return
+        self._signalled = True
+        log.info("%s: stopping", name)
+        self._main.cancel()
+
+    def _last_publication(self) -> None:
+        """At exit, after the sources are closed: the last estimates and health."""
+        try:
+            self.publish_estimates()
+            self.link.put(protocol.HEALTH, self.health())
+        except Exception:  # noqa: BLE001
+            log.exception("final publish failed")
+
+    async def _last_checkpoint(self) -> None:
+        """At exit: the raw windows still pending, then a checkpoint of the last sample."""
+        try:
+            self._capture_raw(force=True)
+            await self.checkpoint()
+        except Exception:  # noqa: BLE001
+            log.exception("final checkpoint failed")
+
+    def _stopped(self) -> None:
+        self.notifier.close()
+        log.info("stopped")
+
+
+def _log_transient_end(task: asyncio.Task) -> None:
+    """A transient task that ended by an error (its own loop logs and goes on; this is the rest)."""
+    if not task.cancelled() and task.exception() is not None:
+        log.error("task %s ended: %s", task.get_name(), task.exception(), exc_info=task.exception())
+
+
+async def _cancel(tasks: list[asyncio.Task]) -> None:
+    """Cancel ``tasks`` and wait until each has ended (their errors are theirs to log)."""
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
 
 
 def _stats_ms(lat: np.ndarray) -> dict:
