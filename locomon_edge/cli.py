@@ -14,9 +14,9 @@ import argparse
 import importlib
 import sys
 
-from .shell.process import pin_blas_threads
+from ._blas import pin_blas_threads
 
-pin_blas_threads()  # one BLAS thread, before numpy is first imported (shell/process.py)
+pin_blas_threads()  # one BLAS thread, before numpy is first imported
 
 from . import __version__
 from .errors import LocomonError

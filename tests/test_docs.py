@@ -36,8 +36,6 @@ DATE = re.compile(r"\b20\d\d-[01]\d-[0-3]\d\b")
 # Mentions in the package's source still to be fixed: (file under locomon_edge/, text, why kept).
 # An entry that matches nothing fails, so the list only shrinks.
 PENDING_MENTIONS: list[tuple[str, str, str]] = [
-    ("shell/runtime.py", "2026-12-13",
-     "the comment on latency_last_sample_ms; the module is being split on another branch"),
 ]
 
 

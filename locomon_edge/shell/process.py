@@ -1,9 +1,9 @@
 """Process tuning of the daemon, in one place. Each hack runs at one fixed moment, and the
 callers say so:
 
-- :func:`pin_blas_threads`: at ``locomon_edge.cli`` import, before numpy is first imported (a
-  BLAS thread pool reads its size once, when numpy loads it). This module therefore imports
-  nothing heavy at module level: ``cli`` imports it before anything else.
+- :func:`~locomon_edge._blas.pin_blas_threads`: at ``locomon_edge.cli`` import, before numpy is
+  first imported (a BLAS thread pool reads its size once, when numpy loads it); it lives in
+  :mod:`locomon_edge._blas` beside the core's one-thread guard, so that ``cli`` needs no app module.
 - :func:`keep_scipy_out`: at the start of ``locomon-edge run`` (:mod:`.daemon`), before numba
   is imported.
 - :func:`freeze_start_up_objects` and :func:`drop_clean_library_pages`: after the warm-up,
@@ -18,16 +18,7 @@ import gc
 import os
 import sys
 
-BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 MADV_DONTNEED = 4
-
-
-def pin_blas_threads() -> None:
-    """The core's small matrix products must not wake a BLAS thread pool: on a loaded 2-core box
-    OpenBLAS's threads stalled them by an order of magnitude against single-threaded. One thread
-    each, unless the environment already says otherwise. Must run before numpy is imported."""
-    for var in BLAS_THREAD_VARS:
-        os.environ.setdefault(var, "1")
 
 
 def keep_scipy_out() -> bool:
