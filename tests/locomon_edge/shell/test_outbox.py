@@ -119,7 +119,13 @@ def test_depot_catches_up_from_sequence_zero(tmp_path):
     depot = None
     s = sub = None
     try:
-        time.sleep(7.0)  # the daemon runs with nobody listening
+        # the daemon runs with nobody listening: 5 s of snapshots after it is ready (its start-up
+        # takes longer on a loaded machine, so wait for it instead of a fixed time)
+        deadline = time.monotonic() + 90.0
+        while "(vehicle " not in (tmp_path / "d.log").read_text() and time.monotonic() < deadline:  # "ready in ... (vehicle"
+            assert proc.poll() is None, (tmp_path / "d.log").read_text()
+            time.sleep(0.1)
+        time.sleep(5.0)
         assert proc.poll() is None, (tmp_path / "d.log").read_text()
         # the depot connects to the vehicle
         import zenoh
