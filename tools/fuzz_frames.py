@@ -32,12 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from locomon_edge.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch  # noqa: E402
-from locomon_edge.frames import CRC_OFFSET, RAW_FULL_SCALE, RAW_NOT_AVAILABLE, Status, frame_crc  # noqa: E402
+from locomon_edge.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FrameBatch
+from locomon_edge.frames import CRC_OFFSET, RAW_FULL_SCALE, RAW_NOT_AVAILABLE, Status, frame_crc
 
 REJECT_KINDS = {
     # kind: the reason the assembler must count it under
