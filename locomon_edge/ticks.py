@@ -62,7 +62,7 @@ class TickBlock:
 
 # slots of AssemblerState.istate, .fstate and .params (see AssemblerState)
 _HAVE_HEAD, _HEAD, _NEXT, _RESET_PENDING, _VEH_RUN = range(5)
-_T_HEAD, _T_LATEST, _SILENT_S = range(3)
+_T_HEAD, _T_LATEST, _SILENT_S, _RATE_HZ = range(4)
 _P_RING, _P_WAIT, _P_MAX_BRIDGE, _P_AHEAD, _P_CONFIRM = range(5)
 # counters (cnt): vehicle-wide
 C_DUPLICATE, C_OUT_OF_ORDER, C_LATE, C_COUNTER_JUMP, C_SKIPPED_TICKS, C_TICKS_OUT, C_RESETS = range(7)
@@ -74,20 +74,105 @@ N_COUNT_B = 4
 FAULT_BITS = int(Status.CONCENTRATOR_FAULT | Status.SYNC_LOST)
 ARRIVAL_TICKS = 8192  # ticks of frame arrival times kept (TickAssembler.first_arrival); divides 2^16
 N_BUS_COUNTS = 64  # per-bus frame counters for bus numbers -1 .. 62 (others: a Python dict)
+BAD_REASONS = ("error_frame", "remote_frame", "unknown_id", "length", "wrong_bus", "crc")
+
+
+# ----------------------------------------------------------------------------------------
+# The assembler's arrays, packed
+#
+# Everything the kernels read and write lives in a few flat buffers, one per dtype: the state,
+# the output buffers and the frame tables in ``ibuf`` (int64), ``fbuf`` (float64), ``ubuf``
+# (uint8) and ``bbuf`` (bool); the per-frame scratch, which grows with the batch, in four more
+# of its own (``sibuf``, ``sfbuf``, ``subuf``, ``sbbuf``). The layout table ``lay`` (int64, one
+# row per field, rows F_*) says where each field is: ``lay[f, L_OFF]`` its offset in its buffer,
+# ``lay[f, L_ROWS]`` and ``lay[f, L_COLS]`` its shape (L_COLS 1 for a vector). The kernels carve
+# the fields as named views (:func:`_vec`, :func:`_mat`, inlined, so that carving costs no call)
+# into the named tuples below; the Python side holds numpy views of the same memory, built by
+# the same carving code (``TickAssembler.state``, ``._out``, ``._tables``, ``._scratch``). So an
+# entry kernel takes a handful of plain arrays: numba's dispatcher unboxes every array argument
+# on each call, and a tuple of arrays (one argument) more slowly still.
+
+L_OFF, L_ROWS, L_COLS = range(3)  # columns of the layout table
+I64, F64, U8, BOOL = range(4)  # the buffers by dtype (scratch: the same four, of its own)
+_DTYPES = (np.int64, np.float64, np.uint8, np.bool_)
+
+# rows of the layout table: AssemblerState, TickOutputs, FrameTables, FrameScratch, each in
+# its tuple's field order
+(F_ISTATE, F_FSTATE, F_CNT, F_CNTB, F_PARAMS, F_COL0, F_NCOL, F_LAST_VALUES, F_RUN_MISSING, F_LAST_IDX,
+ F_LAST_T, F_CAND_VALID, F_CAND_IDX, F_CAND_T, F_CAND_STATUS, F_CAND_FAULT, F_CAND_VALUES, F_CAND_ARR,
+ F_RING_VALUES, F_RING_PRESENT, F_RING_STATUS, F_RING_EMITTED_IDX, F_RING_EMITTED_VALID, F_RING_ARRIVAL,
+ F_ARRIVAL_BY_INDEX,
+ F_OUT_IDX, F_OUT_VALUES, F_OUT_VALID, F_OUT_STATUS, F_OUT_RESET, F_OUT_CUTS,
+ F_FRAME_IDS, F_DATA_IDS, F_SCALE, F_CRC_TABLE, F_BUS_COUNTS, F_BAD_COUNTS,
+ F_S_EXPECTED, F_S_BOGIE, F_S_REASON, F_S_COUNTER, F_S_STATUS, F_S_VALUES, F_S_T, F_S_ARRIVAL,
+ F_S_FAULT) = range(46)
+N_FIELDS = 46
+
+
+def _field_specs(nb: int, n_ch: int, max_nch: int, ring: int, cap: int, n: int) -> tuple:
+    """(buffer, shape) of each row of the layout table, for ``nb`` bogies, ``n_ch`` channels
+    of all bogies (``max_nch`` of the largest bogie), a ring of ``ring`` ticks, outputs for
+    ``cap`` ticks and scratch for ``n`` frames. What each field means: the named tuples below."""
+    return (
+        # AssemblerState
+        (I64, (5,)), (F64, (4,)), (I64, (N_COUNT,)), (I64, (N_COUNT_B, nb)), (I64, (5,)),
+        (I64, (nb,)), (I64, (nb,)), (F64, (n_ch,)), (I64, (nb,)), (I64, (nb,)),
+        (F64, (nb,)), (I64, (nb,)), (I64, (nb,)), (F64, (nb,)), (U8, (nb,)), (BOOL, (nb,)),
+        (F64, (nb, max_nch)), (F64, (nb,)),
+        (F64, (ring, n_ch)), (U8, (ring, nb)), (U8, (ring, nb)), (I64, (ring,)), (BOOL, (ring, nb)),
+        (F64, (ring,)), (F64, (ARRIVAL_TICKS,)),
+        # TickOutputs
+        (I64, (cap,)), (F64, (cap, n_ch)), (BOOL, (cap, nb)), (U8, (cap, nb)), (BOOL, (cap,)),
+        (I64, (cap + 1,)),
+        # FrameTables
+        (I64, (nb,)), (I64, (nb,)), (F64, (nb, max_nch)), (I64, (256,)), (I64, (N_BUS_COUNTS,)),
+        (I64, (len(BAD_REASONS) + 1,)),
+        # FrameScratch
+        (I64, (n,)), (I64, (n,)), (I64, (n,)), (I64, (n,)), (U8, (n,)), (F64, (n, max_nch)),
+        (F64, (n,)), (F64, (n,)), (BOOL, (n,)),
+    )
+
+
+def _pack(specs, lay: np.ndarray, rows: range) -> tuple[np.ndarray, ...]:
+    """Fill ``lay`` for ``rows`` (fields laid out one after the other in their buffers) and
+    return the four zeroed buffers (int64, float64, uint8, bool) they need."""
+    size = [0, 0, 0, 0]
+    for f in rows:
+        kind, shape = specs[f]
+        r, c = (shape[0], 1) if len(shape) == 1 else shape
+        lay[f, L_OFF], lay[f, L_ROWS], lay[f, L_COLS] = size[kind], r, c
+        size[kind] += r * c
+    return tuple(np.zeros(size[k], _DTYPES[k]) for k in range(4))
+
+
+@njit(inline="always", cache=True)
+def _vec(buf, lay, f):
+    """Field ``f`` of the layout table: a vector view of its buffer."""
+    o = lay[f, L_OFF]
+    return buf[o:o + lay[f, L_ROWS]]
+
+
+@njit(inline="always", cache=True)
+def _mat(buf, lay, f):
+    """Field ``f`` of the layout table: a matrix view (L_ROWS x L_COLS) of its buffer."""
+    o = lay[f, L_OFF]
+    r = lay[f, L_ROWS]
+    c = lay[f, L_COLS]
+    return buf[o:o + r * c].reshape((r, c))
 
 
 class AssemblerState(NamedTuple):
     """The state of a :class:`TickAssembler`, updated in place by its kernels (n_b bogies, n_ch
-    channels of all bogies, R = ``ring_ticks``). The kernels take these fields as positional
-    arguments in this order (``*state``): numba types separate array arguments on its fastest
-    dispatch path, a tuple of arrays on a slower one, and the kernels run once per frame batch."""
+    channels of all bogies, R = ``ring_ticks``): views of the packed buffers (rows F_ISTATE ..
+    F_ARRIVAL_BY_INDEX of the layout table)."""
 
     istate: np.ndarray  # (5,) int64: _HAVE_HEAD 1 once a frame was accepted, _HEAD the highest
     #                     sample index accepted, _NEXT the next tick to emit, _RESET_PENDING 1 if
     #                     the next emitted tick starts a reset block, _VEH_RUN consecutive ticks
     #                     without a frame of any bogie
-    fstate: np.ndarray  # (3,) float64: _T_HEAD the head frame's timestamp (s), _T_LATEST the
-    #                     latest frame timestamp (s), _SILENT_S the silent_s setting (s)
+    fstate: np.ndarray  # (4,) float64: _T_HEAD the head frame's timestamp (s), _T_LATEST the
+    #                     latest frame timestamp (s), _SILENT_S the silent_s setting (s),
+    #                     _RATE_HZ the sample rate (Hz)
     cnt: np.ndarray  # (N_COUNT,) int64 vehicle-wide counters, slots C_*
     cntb: np.ndarray  # (N_COUNT_B, n_b) int64 per-bogie counters, slots CB_*
     params: np.ndarray  # (5,) int64 gap policy: _P_RING ring_ticks, _P_WAIT wait_ticks,
@@ -95,7 +180,6 @@ class AssemblerState(NamedTuple):
     #                     _P_CONFIRM confirm_ticks
     col0: np.ndarray  # (n_b,) int64 first column of each bogie's channels in a tick row
     ncol: np.ndarray  # (n_b,) int64 number of channels of each bogie
-    rate_hz: float  # sample rate
     last_values: np.ndarray  # (n_ch,) float64 last emitted value of each channel (held over a bridge)
     run_missing: np.ndarray  # (n_b,) int64 consecutive ticks without a good frame of each bogie
     last_idx: np.ndarray  # (n_b,) int64 highest sample index accepted per bogie
@@ -119,17 +203,19 @@ class AssemblerState(NamedTuple):
 
 
 class TickOutputs(NamedTuple):
-    """Output buffers of the assembler kernels (cap ticks), passed as ``*out`` after the state."""
+    """Output buffers of the assembler kernels (cap ticks; rows F_OUT_*)."""
 
     idx: np.ndarray  # (cap,) int64 sample index of each emitted tick
     values: np.ndarray  # (cap, n_ch) float64
     valid: np.ndarray  # (cap, n_b) bool
     status: np.ndarray  # (cap, n_b) uint8
     reset: np.ndarray  # (cap,) bool the tick starts a reset block
+    cuts: np.ndarray  # (cap + 1,) int64 edges of the blocks of a push's ticks (see _cut_blocks)
 
 
 class FrameTables(NamedTuple):
-    """What the push kernel's framing/CRC/decode pass needs, and the frame counters it keeps."""
+    """What the push kernel's framing/CRC/decode pass needs, and the frame counters it keeps
+    (rows F_FRAME_IDS .. F_BAD_COUNTS)."""
 
     frame_ids: np.ndarray  # (n_b,) int64 CAN id of each bogie's frame
     data_ids: np.ndarray  # (n_b,) int64 data id appended to the CRC
@@ -140,7 +226,8 @@ class FrameTables(NamedTuple):
 
 
 class FrameScratch(NamedTuple):
-    """Per-frame scratch of the push kernel (capacity n frames); the good frames are compacted."""
+    """Per-frame scratch of the push kernel (capacity n frames; rows F_S_*, in the scratch
+    buffers); the good frames are compacted."""
 
     expected: np.ndarray  # (n,) int64 expected bogie of each frame's bus (-1: unknown)
     bogie: np.ndarray  # (n,) int64
@@ -153,100 +240,137 @@ class FrameScratch(NamedTuple):
     fault: np.ndarray  # (n,) bool concentrator fault
 
 
+@njit(inline="always", cache=True)
+def _state_views(ibuf, fbuf, ubuf, bbuf, lay):
+    """The :class:`AssemblerState` in the packed buffers."""
+    return AssemblerState(
+        _vec(ibuf, lay, F_ISTATE), _vec(fbuf, lay, F_FSTATE), _vec(ibuf, lay, F_CNT), _mat(ibuf, lay, F_CNTB),
+        _vec(ibuf, lay, F_PARAMS), _vec(ibuf, lay, F_COL0), _vec(ibuf, lay, F_NCOL),
+        _vec(fbuf, lay, F_LAST_VALUES), _vec(ibuf, lay, F_RUN_MISSING), _vec(ibuf, lay, F_LAST_IDX),
+        _vec(fbuf, lay, F_LAST_T), _vec(ibuf, lay, F_CAND_VALID), _vec(ibuf, lay, F_CAND_IDX),
+        _vec(fbuf, lay, F_CAND_T), _vec(ubuf, lay, F_CAND_STATUS), _vec(bbuf, lay, F_CAND_FAULT),
+        _mat(fbuf, lay, F_CAND_VALUES), _vec(fbuf, lay, F_CAND_ARR),
+        _mat(fbuf, lay, F_RING_VALUES), _mat(ubuf, lay, F_RING_PRESENT), _mat(ubuf, lay, F_RING_STATUS),
+        _vec(ibuf, lay, F_RING_EMITTED_IDX), _mat(bbuf, lay, F_RING_EMITTED_VALID),
+        _vec(fbuf, lay, F_RING_ARRIVAL), _vec(fbuf, lay, F_ARRIVAL_BY_INDEX))
+
+
+@njit(inline="always", cache=True)
+def _output_views(ibuf, fbuf, ubuf, bbuf, lay):
+    """The :class:`TickOutputs` in the packed buffers."""
+    return TickOutputs(_vec(ibuf, lay, F_OUT_IDX), _mat(fbuf, lay, F_OUT_VALUES), _mat(bbuf, lay, F_OUT_VALID),
+                       _mat(ubuf, lay, F_OUT_STATUS), _vec(bbuf, lay, F_OUT_RESET), _vec(ibuf, lay, F_OUT_CUTS))
+
+
+@njit(inline="always", cache=True)
+def _table_views(ibuf, fbuf, lay):
+    """The :class:`FrameTables` in the packed buffers."""
+    return FrameTables(_vec(ibuf, lay, F_FRAME_IDS), _vec(ibuf, lay, F_DATA_IDS), _mat(fbuf, lay, F_SCALE),
+                       _vec(ibuf, lay, F_CRC_TABLE), _vec(ibuf, lay, F_BUS_COUNTS), _vec(ibuf, lay, F_BAD_COUNTS))
+
+
+@njit(inline="always", cache=True)
+def _scratch_views(sibuf, sfbuf, subuf, sbbuf, lay):
+    """The :class:`FrameScratch` in the scratch buffers."""
+    return FrameScratch(_vec(sibuf, lay, F_S_EXPECTED), _vec(sibuf, lay, F_S_BOGIE), _vec(sibuf, lay, F_S_REASON),
+                        _vec(sibuf, lay, F_S_COUNTER), _vec(subuf, lay, F_S_STATUS), _mat(sfbuf, lay, F_S_VALUES),
+                        _vec(sfbuf, lay, F_S_T), _vec(sfbuf, lay, F_S_ARRIVAL), _vec(sbbuf, lay, F_S_FAULT))
+
+
 @njit(cache=True)
-def _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
-              ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
-              run_missing, ring_arrival, arrival_by_index,
-              out_idx, out_values, out_valid, out_status, out_reset, n_out):
-    """Emit tick istate[_NEXT] into the outputs (or skip it). Returns the new n_out. The tick's
-    earliest frame arrival goes to ``arrival_by_index[i % len]`` (inf: no frame)."""
-    R = params[_P_RING]
-    max_bridge = params[_P_MAX_BRIDGE]
-    nb = ring_present.shape[1]
-    i = istate[_NEXT]
+def _emit_one(st, out, n_out):
+    """Emit tick ``st.istate[_NEXT]`` (``st`` an :class:`AssemblerState`) into the outputs ``out``
+    (:class:`TickOutputs`), or skip it. Returns the new n_out. The tick's earliest frame arrival
+    goes to ``st.arrival_by_index[i % len]`` (inf: no frame)."""
+    R = st.params[_P_RING]
+    max_bridge = st.params[_P_MAX_BRIDGE]
+    nb = st.ring_present.shape[1]
+    i = st.istate[_NEXT]
     slot = i % R
     n_arrived = 0
     for b in range(nb):
-        if ring_present[slot, b] > 0:
+        if st.ring_present[slot, b] > 0:
             n_arrived += 1
     if n_arrived == 0:
-        istate[_VEH_RUN] += 1
-        if istate[_VEH_RUN] > max_bridge:
+        st.istate[_VEH_RUN] += 1
+        if st.istate[_VEH_RUN] > max_bridge:
             for b in range(nb):
-                cntb[CB_LOST, b] += 1
-                run_missing[b] += 1
-            cnt[C_SKIPPED_TICKS] += 1
-            istate[_RESET_PENDING] = 1
-            ring_emitted_idx[slot] = -1
-            arrival_by_index[i % arrival_by_index.shape[0]] = np.inf
-            ring_arrival[slot] = np.inf
-            istate[_NEXT] = i + 1
+                st.cntb[CB_LOST, b] += 1
+                st.run_missing[b] += 1
+            st.cnt[C_SKIPPED_TICKS] += 1
+            st.istate[_RESET_PENDING] = 1
+            st.ring_emitted_idx[slot] = -1
+            st.arrival_by_index[i % st.arrival_by_index.shape[0]] = np.inf
+            st.ring_arrival[slot] = np.inf
+            st.istate[_NEXT] = i + 1
             return n_out
     else:
-        istate[_VEH_RUN] = 0
+        st.istate[_VEH_RUN] = 0
     for b in range(nb):
-        c0 = col0[b]
-        nc = ncol[b]
-        p = ring_present[slot, b]
+        c0 = st.col0[b]
+        nc = st.ncol[b]
+        p = st.ring_present[slot, b]
         if p == 1:
             for j in range(nc):
-                v = ring_values[slot, c0 + j]
-                out_values[n_out, c0 + j] = v
-                last_values[c0 + j] = v
-            out_valid[n_out, b] = True
-            out_status[n_out, b] = ring_status[slot, b]
-            if run_missing[b] > max_bridge:
-                istate[_RESET_PENDING] = 1
-            run_missing[b] = 0
-            ring_emitted_valid[slot, b] = True
+                v = st.ring_values[slot, c0 + j]
+                out.values[n_out, c0 + j] = v
+                st.last_values[c0 + j] = v
+            out.valid[n_out, b] = True
+            out.status[n_out, b] = st.ring_status[slot, b]
+            if st.run_missing[b] > max_bridge:
+                st.istate[_RESET_PENDING] = 1
+            st.run_missing[b] = 0
+            st.ring_emitted_valid[slot, b] = True
         else:
             if p == 0:
-                cntb[CB_LOST, b] += 1
-                out_status[n_out, b] = 0
+                st.cntb[CB_LOST, b] += 1
+                out.status[n_out, b] = 0
             else:
-                out_status[n_out, b] = ring_status[slot, b]
-            run_missing[b] += 1
-            out_valid[n_out, b] = False
-            if run_missing[b] <= max_bridge:
-                cntb[CB_BRIDGED, b] += 1
+                out.status[n_out, b] = st.ring_status[slot, b]
+            st.run_missing[b] += 1
+            out.valid[n_out, b] = False
+            if st.run_missing[b] <= max_bridge:
+                st.cntb[CB_BRIDGED, b] += 1
                 for j in range(nc):
-                    out_values[n_out, c0 + j] = last_values[c0 + j]
+                    out.values[n_out, c0 + j] = st.last_values[c0 + j]
             else:
                 for j in range(nc):
-                    out_values[n_out, c0 + j] = np.nan
-            ring_emitted_valid[slot, b] = False
-        ring_present[slot, b] = 0
-    out_idx[n_out] = i
-    arrival_by_index[i % arrival_by_index.shape[0]] = ring_arrival[slot]
-    ring_arrival[slot] = np.inf
-    out_reset[n_out] = istate[_RESET_PENDING] != 0
-    if istate[_RESET_PENDING] != 0:
-        cnt[C_RESETS] += 1
-    istate[_RESET_PENDING] = 0
-    ring_emitted_idx[slot] = i
-    cnt[C_TICKS_OUT] += 1
-    istate[_NEXT] = i + 1
+                    out.values[n_out, c0 + j] = np.nan
+            st.ring_emitted_valid[slot, b] = False
+        st.ring_present[slot, b] = 0
+    out.idx[n_out] = i
+    st.arrival_by_index[i % st.arrival_by_index.shape[0]] = st.ring_arrival[slot]
+    st.ring_arrival[slot] = np.inf
+    out.reset[n_out] = st.istate[_RESET_PENDING] != 0
+    if st.istate[_RESET_PENDING] != 0:
+        st.cnt[C_RESETS] += 1
+    st.istate[_RESET_PENDING] = 0
+    st.ring_emitted_idx[slot] = i
+    st.cnt[C_TICKS_OUT] += 1
+    st.istate[_NEXT] = i + 1
     return n_out + 1
 
 
 @njit(cache=True)
-def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
-              istate, fstate, cnt, cntb, params, col0, ncol, rate_hz,
-              last_values, run_missing, last_idx, last_t,
-              cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values, cand_arr,
-              ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
-              ring_arrival, arrival_by_index,
-              out_idx, out_values, out_valid, out_status, out_reset):
+def _assemble(bogie, counter, t, vals, status, fault, arr, flush, ibuf, fbuf, ubuf, bbuf, lay):
+    """:func:`_assemble_frames` on the packed buffers (see the layout above): the entry for
+    :meth:`TickAssembler.flush` and for the frames a push could not take at once."""
+    return _assemble_frames(bogie, counter, t, vals, status, fault, arr, flush,
+                            _state_views(ibuf, fbuf, ubuf, bbuf, lay), _output_views(ibuf, fbuf, ubuf, bbuf, lay))
+
+
+@njit(cache=True)
+def _assemble_frames(bogie, counter, t, vals, status, fault, arr, flush, st, out):
     """Sequential core of :class:`TickAssembler` (see the comment above). Consumes frames while
     the outputs have room; returns (frames consumed, ticks written). ``arr`` is each frame's
-    arrival time (the latency clock); a tick keeps the earliest of its frames'. After the frames:
-    the fields of :class:`AssemblerState`, then of :class:`TickOutputs`."""
-    R = params[_P_RING]
-    wait = params[_P_WAIT]
-    max_bridge = params[_P_MAX_BRIDGE]
-    ahead = params[_P_AHEAD]
-    confirm = params[_P_CONFIRM]
-    cap = out_idx.shape[0]
+    arrival time (the latency clock); a tick keeps the earliest of its frames'. ``st``: the
+    :class:`AssemblerState`, ``out``: the :class:`TickOutputs`."""
+    R = st.params[_P_RING]
+    wait = st.params[_P_WAIT]
+    max_bridge = st.params[_P_MAX_BRIDGE]
+    ahead = st.params[_P_AHEAD]
+    confirm = st.params[_P_CONFIRM]
+    cap = out.idx.shape[0]
     n = bogie.shape[0]
     n_out = 0
     k = 0
@@ -255,129 +379,120 @@ def _assemble(bogie, counter, t, vals, status, fault, arr, flush,
             break
         b = bogie[k]
         c = counter[k]
-        if istate[_HAVE_HEAD] == 0:
-            istate[_HAVE_HEAD] = 1
-            istate[_HEAD] = c
-            istate[_NEXT] = c
-            fstate[_T_HEAD] = t[k]
-            fstate[_T_LATEST] = t[k]
-            for bb in range(last_t.shape[0]):
-                last_t[bb] = t[k]  # every bus gets silent_s to show up
+        if st.istate[_HAVE_HEAD] == 0:
+            st.istate[_HAVE_HEAD] = 1
+            st.istate[_HEAD] = c
+            st.istate[_NEXT] = c
+            st.fstate[_T_HEAD] = t[k]
+            st.fstate[_T_LATEST] = t[k]
+            for bb in range(st.last_t.shape[0]):
+                st.last_t[bb] = t[k]  # every bus gets silent_s to show up
             idx = c
         else:
-            e = istate[_HEAD] + np.int64(np.round((t[k] - fstate[_T_HEAD]) * rate_hz))
+            e = st.istate[_HEAD] + np.int64(np.round((t[k] - st.fstate[_T_HEAD]) * st.fstate[_RATE_HZ]))
             d = (c - e) % 65536
             if d >= 32768:
                 d -= 65536
             idx = e + d
         # up to two frames to accept: a confirmed candidate, then this one
         n_acc = 1
-        if cand_valid[b] != 0 and idx > cand_idx[b] and idx - cand_idx[b] <= confirm:
+        if st.cand_valid[b] != 0 and idx > st.cand_idx[b] and idx - st.cand_idx[b] <= confirm:
             n_acc = 2  # the held frame is confirmed by its follower
-        elif idx > istate[_HEAD] + ahead:
+        elif idx > st.istate[_HEAD] + ahead:
             # too far ahead of the head: hold it as this bus's candidate until a follower confirms
             # it (a held candidate that was never confirmed counts as a counter jump)
-            if cand_valid[b] != 0:
-                cnt[C_COUNTER_JUMP] += 1
-            cand_valid[b] = 1
-            cand_idx[b] = idx
-            cand_t[b] = t[k]
-            cand_status[b] = status[k]
-            cand_fault[b] = fault[k]
-            cand_arr[b] = arr[k]
-            for j in range(ncol[b]):
-                cand_values[b, j] = vals[k, j]
+            if st.cand_valid[b] != 0:
+                st.cnt[C_COUNTER_JUMP] += 1
+            st.cand_valid[b] = 1
+            st.cand_idx[b] = idx
+            st.cand_t[b] = t[k]
+            st.cand_status[b] = status[k]
+            st.cand_fault[b] = fault[k]
+            st.cand_arr[b] = arr[k]
+            for j in range(st.ncol[b]):
+                st.cand_values[b, j] = vals[k, j]
             k += 1
             continue
-        elif cand_valid[b] != 0:
-            cnt[C_COUNTER_JUMP] += 1
-            cand_valid[b] = 0
+        elif st.cand_valid[b] != 0:
+            st.cnt[C_COUNTER_JUMP] += 1
+            st.cand_valid[b] = 0
         for a in range(n_acc):
             if n_acc == 2 and a == 0:
-                fi = cand_idx[b]
-                ft = cand_t[b]
-                fs = cand_status[b]
-                ff = cand_fault[b]
-                fa = cand_arr[b]
+                fi = st.cand_idx[b]
+                ft = st.cand_t[b]
+                fs = st.cand_status[b]
+                ff = st.cand_fault[b]
+                fa = st.cand_arr[b]
             else:
                 fi = idx
                 ft = t[k]
                 fs = status[k]
                 ff = fault[k]
                 fa = arr[k]
-            if fi < istate[_NEXT]:
+            if fi < st.istate[_NEXT]:
                 slot = fi % R
-                if ring_emitted_idx[slot] == fi and ring_emitted_valid[slot, b]:
-                    cnt[C_DUPLICATE] += 1
+                if st.ring_emitted_idx[slot] == fi and st.ring_emitted_valid[slot, b]:
+                    st.cnt[C_DUPLICATE] += 1
                 else:
-                    cnt[C_LATE] += 1
+                    st.cnt[C_LATE] += 1
                 continue
-            if fi > istate[_HEAD]:
-                istate[_HEAD] = fi
-                fstate[_T_HEAD] = ft
-            if ft > fstate[_T_LATEST]:
-                fstate[_T_LATEST] = ft
-            if ft > last_t[b]:
-                last_t[b] = ft
-            while istate[_NEXT] <= istate[_HEAD] - (R - 2 * wait - 2):  # ring capacity
-                n_out = _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
-                                  ring_values, ring_present, ring_status, ring_emitted_idx,
-                                  ring_emitted_valid, run_missing, ring_arrival, arrival_by_index,
-                                  out_idx, out_values, out_valid, out_status, out_reset, n_out)
+            if fi > st.istate[_HEAD]:
+                st.istate[_HEAD] = fi
+                st.fstate[_T_HEAD] = ft
+            if ft > st.fstate[_T_LATEST]:
+                st.fstate[_T_LATEST] = ft
+            if ft > st.last_t[b]:
+                st.last_t[b] = ft
+            while st.istate[_NEXT] <= st.istate[_HEAD] - (R - 2 * wait - 2):  # ring capacity
+                n_out = _emit_one(st, out, n_out)
             slot = fi % R
-            if ring_present[slot, b] != 0:
-                cnt[C_DUPLICATE] += 1
+            if st.ring_present[slot, b] != 0:
+                st.cnt[C_DUPLICATE] += 1
                 continue
-            if fi < last_idx[b]:
-                cnt[C_OUT_OF_ORDER] += 1
+            if fi < st.last_idx[b]:
+                st.cnt[C_OUT_OF_ORDER] += 1
             else:
-                last_idx[b] = fi
-            c0 = col0[b]
-            for j in range(ncol[b]):
+                st.last_idx[b] = fi
+            c0 = st.col0[b]
+            for j in range(st.ncol[b]):
                 if n_acc == 2 and a == 0:
-                    ring_values[slot, c0 + j] = cand_values[b, j]
+                    st.ring_values[slot, c0 + j] = st.cand_values[b, j]
                 else:
-                    ring_values[slot, c0 + j] = vals[k, j]
-            ring_status[slot, b] = fs
-            if fa < ring_arrival[slot]:
-                ring_arrival[slot] = fa
+                    st.ring_values[slot, c0 + j] = vals[k, j]
+            st.ring_status[slot, b] = fs
+            if fa < st.ring_arrival[slot]:
+                st.ring_arrival[slot] = fa
             if ff:
-                ring_present[slot, b] = 2
-                cntb[CB_FAULT, b] += 1
+                st.ring_present[slot, b] = 2
+                st.cntb[CB_FAULT, b] += 1
             else:
-                ring_present[slot, b] = 1
-                cntb[CB_FRAMES_OK, b] += 1
+                st.ring_present[slot, b] = 1
+                st.cntb[CB_FRAMES_OK, b] += 1
         if n_acc == 2:
-            cand_valid[b] = 0
+            st.cand_valid[b] = 0
         # emit every tick that is ready: each bogie's frame is there, or that bogie has moved
         # ``wait`` ticks past it (the frame is lost: a bus delivers in order), or has been
         # silent for ``silent_s`` of arrival time (it no longer holds back the others)
-        nb = ring_present.shape[1]
-        while istate[_NEXT] <= istate[_HEAD]:
-            i = istate[_NEXT]
+        nb = st.ring_present.shape[1]
+        while st.istate[_NEXT] <= st.istate[_HEAD]:
+            i = st.istate[_NEXT]
             slot = i % R
             ready = True
             for bb in range(nb):
-                if (ring_present[slot, bb] == 0 and last_idx[bb] < i + wait
-                        and fstate[_T_LATEST] - last_t[bb] <= fstate[_SILENT_S]):
+                if (st.ring_present[slot, bb] == 0 and st.last_idx[bb] < i + wait
+                        and st.fstate[_T_LATEST] - st.last_t[bb] <= st.fstate[_SILENT_S]):
                     ready = False
             if not ready:
                 break
-            n_out = _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
-                              ring_values, ring_present, ring_status, ring_emitted_idx,
-                              ring_emitted_valid, run_missing, ring_arrival, arrival_by_index,
-                              out_idx, out_values, out_valid, out_status, out_reset, n_out)
+            n_out = _emit_one(st, out, n_out)
         k += 1
-    if flush and k == n and istate[_HAVE_HEAD] != 0:
-        for bb in range(cand_valid.shape[0]):
-            if cand_valid[bb] != 0:
-                cnt[C_COUNTER_JUMP] += 1
-                cand_valid[bb] = 0
-        while istate[_NEXT] <= istate[_HEAD] and n_out < cap:
-            n_out = _emit_one(istate, cntb, cnt, params, col0, ncol, last_values,
-                              ring_values, ring_present, ring_status, ring_emitted_idx,
-                              ring_emitted_valid, run_missing, ring_arrival, arrival_by_index,
-                              out_idx, out_values, out_valid, out_status, out_reset, n_out)
+    if flush and k == n and st.istate[_HAVE_HEAD] != 0:
+        for bb in range(st.cand_valid.shape[0]):
+            if st.cand_valid[bb] != 0:
+                st.cnt[C_COUNTER_JUMP] += 1
+                st.cand_valid[bb] = 0
+        while st.istate[_NEXT] <= st.istate[_HEAD] and n_out < cap:
+            n_out = _emit_one(st, out, n_out)
     return k, n_out
 
 
@@ -436,73 +551,64 @@ def _classify_decode(ids, dlc, is_fd, flags, expected, data, frame_ids, data_ids
 
 @njit(cache=True)
 def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr0, arr_per_s,
-                 fids, dids, scale, table, bus_counts, bad_counts,
-                 s_exp, s_bogie, s_reason, s_counter, s_status, s_vals, s_t, s_arr, s_fault,
-                 istate, fstate, cnt, cntb, params, col0, ncol, rate_hz,
-                 last_values, run_missing, last_idx, last_t,
-                 cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values, cand_arr,
-                 ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
-                 ring_arrival, arrival_by_index,
-                 out_idx, out_values, out_valid, out_status, out_reset, cuts):
-    """:meth:`TickAssembler.push` in one call: per-bus frame counts (``bus_counts[bus + 1]``), the
-    framing/CRC/decode pass (:func:`_classify_decode`, bad frames counted in ``bad_counts`` by
-    reason and dropped), the good frames compacted into the scratch arrays ``s_*`` (arrival
-    ``arr0 + arr_per_s * timestamp``), then :func:`_assemble`; the emitted ticks are cut into
-    blocks at resets and index jumps, ``cuts[0..n_blocks]`` their edges. After the batch's columns
-    and arrival clock come the fields of :class:`FrameTables`, :class:`FrameScratch` (``s_*``),
-    :class:`AssemblerState` and :class:`TickOutputs`, in order, then ``cuts``. Returns (good frames,
-    good frames consumed, ticks written, blocks, frames on a bus outside ``bus_counts``, the first
-    block's reset flag, the head index (-1: none yet), and fresh copies of the written ticks'
-    index, values, valid, status: the blocks' arrays, made here because every separate numpy
-    call afterwards would start on caches gone cold during the 10 ms between the daemon's
-    slices)."""
+                 ibuf, fbuf, ubuf, bbuf, sibuf, sfbuf, subuf, sbbuf, lay):
+    """:meth:`TickAssembler.push` in one call: per-bus frame counts (``tab.bus_counts[bus + 1]``),
+    the framing/CRC/decode pass (:func:`_classify_decode`, bad frames counted in
+    ``tab.bad_counts`` by reason and dropped), the good frames compacted into the scratch ``sc``
+    (arrival ``arr0 + arr_per_s * timestamp``), then :func:`_assemble_frames`; the emitted ticks
+    are cut into blocks at resets and index jumps, ``out.cuts[0..n_blocks]`` their edges. After
+    the batch's columns and arrival clock come the packed buffers and the layout table (see the
+    layout above). Returns (good frames, good frames consumed, ticks written, blocks, frames on a
+    bus outside ``bus_counts``, the first block's reset flag, the head index (-1: none yet), and
+    fresh copies of the written ticks' index, values, valid, status: the blocks' arrays, made
+    here because every separate numpy call afterwards would start on caches gone cold during the
+    10 ms between the daemon's slices)."""
+    st = _state_views(ibuf, fbuf, ubuf, bbuf, lay)
+    out = _output_views(ibuf, fbuf, ubuf, bbuf, lay)
+    tab = _table_views(ibuf, fbuf, lay)
+    sc = _scratch_views(sibuf, sfbuf, subuf, sbbuf, lay)
     n = ts.shape[0]
-    nbus = bus_counts.shape[0]
+    nbus = tab.bus_counts.shape[0]
     other = 0
     for i in range(n):
         c = np.int64(channel[i]) + 1
         if c >= 0 and c < nbus:
-            bus_counts[c] += 1
+            tab.bus_counts[c] += 1
         else:
             other += 1
         if exp.shape[0] == n:
-            s_exp[i] = exp[i]
+            sc.expected[i] = exp[i]
         else:
-            s_exp[i] = exp_scalar
-    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], s_exp[:n], data, fids, dids, scale, ncol, table,
-                     s_bogie, s_reason, s_counter, s_status, s_vals)
+            sc.expected[i] = exp_scalar
+    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], sc.expected[:n], data, tab.frame_ids, tab.data_ids, tab.scale, st.ncol, tab.crc_table,
+                     sc.bogie, sc.reason, sc.counter, sc.status, sc.values)
     g = 0
-    nc = s_vals.shape[1]
+    nc = sc.values.shape[1]
     for i in range(n):
-        r = s_reason[i]
+        r = sc.reason[i]
         if r != 0:
-            bad_counts[r] += 1
+            tab.bad_counts[r] += 1
             continue
         if g != i:
-            s_bogie[g] = s_bogie[i]
-            s_counter[g] = s_counter[i]
-            s_status[g] = s_status[i]
+            sc.bogie[g] = sc.bogie[i]
+            sc.counter[g] = sc.counter[i]
+            sc.status[g] = sc.status[i]
             for j in range(nc):
-                s_vals[g, j] = s_vals[i, j]
-        s_t[g] = ts[i]
-        s_arr[g] = arr0 + arr_per_s * ts[i]
-        s_fault[g] = (s_status[g] & FAULT_BITS) != 0
+                sc.values[g, j] = sc.values[i, j]
+        sc.t[g] = ts[i]
+        sc.arrival[g] = arr0 + arr_per_s * ts[i]
+        sc.fault[g] = (sc.status[g] & FAULT_BITS) != 0
         g += 1
     k = 0
     m = 0
     if g > 0:
-        k, m = _assemble(s_bogie[:g], s_counter[:g], s_t[:g], s_vals[:g], s_status[:g], s_fault[:g], s_arr[:g], False,
-                         istate, fstate, cnt, cntb, params, col0, ncol, rate_hz,
-                         last_values, run_missing, last_idx, last_t,
-                         cand_valid, cand_idx, cand_t, cand_status, cand_fault, cand_values, cand_arr,
-                         ring_values, ring_present, ring_status, ring_emitted_idx, ring_emitted_valid,
-                         ring_arrival, arrival_by_index,
-                         out_idx, out_values, out_valid, out_status, out_reset)
-    nblk = _cut_blocks(out_idx, out_reset, m, cuts)
-    first_reset = m > 0 and out_reset[0]
-    head = istate[_HEAD] if istate[_HAVE_HEAD] != 0 else np.int64(-1)
-    return (g, k, m, nblk, other, first_reset, head, out_idx[:m].copy(), out_values[:m].copy(),
-            out_valid[:m].copy(), out_status[:m].copy())
+        k, m = _assemble_frames(sc.bogie[:g], sc.counter[:g], sc.t[:g], sc.values[:g], sc.status[:g],
+                                sc.fault[:g], sc.arrival[:g], False, st, out)
+    nblk = _cut_blocks(out.idx, out.reset, m, out.cuts)
+    first_reset = m > 0 and out.reset[0]
+    head = st.istate[_HEAD] if st.istate[_HAVE_HEAD] != 0 else np.int64(-1)
+    return (g, k, m, nblk, other, first_reset, head, out.idx[:m].copy(), out.values[:m].copy(),
+            out.valid[:m].copy(), out.status[:m].copy())
 
 
 @njit(cache=True)
@@ -536,42 +642,23 @@ def _cut_blocks(out_idx, out_reset, m, cuts):
     return nblk
 
 
-def _python_twin():
-    """The plain-Python twin of :func:`_assemble` (same code, calling the twin of _emit_one)."""
+def _python_twins() -> dict:
+    """This module's globals with every kernel replaced by its plain-Python twin (the same code,
+    its calls to other kernels going to their twins): ``_python_twins()["_push_frames"]``."""
     import types
 
     env = dict(globals())
-    env["_emit_one"] = _emit_one.py_func
-    return types.FunctionType(_assemble.py_func.__code__, env, "_assemble_py")
+    for name, value in list(env.items()):
+        py = getattr(value, "py_func", None)
+        if py is not None:
+            env[name] = types.FunctionType(py.__code__, env, name, py.__defaults__)
+    return env
 
 
-def _python_twin_push():
-    """The plain-Python twin of :func:`_push_frames` (calling the twins of the kernels it calls)."""
-    import types
-
-    env = dict(globals())
-    env["_emit_one"] = _emit_one.py_func
-    env["_assemble"] = types.FunctionType(_assemble.py_func.__code__, env, "_assemble_py")
-    env["_classify_decode"] = _classify_decode.py_func
-    env["_cut_blocks"] = _cut_blocks.py_func
-    return types.FunctionType(_push_frames.py_func.__code__, env, "_push_frames_py")
-
-
-def _parameters(kernel) -> tuple[str, ...]:
-    code = kernel.py_func.__code__
-    return code.co_varnames[: code.co_argcount]
-
-
-# the kernels' parameters follow the field order of the state tuples (see AssemblerState)
-_N_STATE, _N_OUT = len(AssemblerState._fields), len(TickOutputs._fields)
-assert _parameters(_assemble)[8:8 + _N_STATE] == AssemblerState._fields
-assert _parameters(_push_frames)[-1 - _N_OUT - _N_STATE:-1 - _N_OUT] == AssemblerState._fields
-# 11 batch arguments, the four tuples, cuts
-assert len(_parameters(_push_frames)) == 11 + sum(len(g._fields) for g in (FrameTables, FrameScratch, AssemblerState,
-                                                                          TickOutputs)) + 1
-
-
-BAD_REASONS = ("error_frame", "remote_frame", "unknown_id", "length", "wrong_bus", "crc")
+# the layout table's rows follow the named tuples' fields (the views are carved in that order)
+assert [len(g._fields) for g in (AssemblerState, TickOutputs, FrameTables, FrameScratch)] == [
+    F_OUT_IDX, F_FRAME_IDS - F_OUT_IDX, F_S_EXPECTED - F_FRAME_IDS, N_FIELDS - F_S_EXPECTED]
+assert len(_field_specs(1, 1, 1, 1, 1, 1)) == N_FIELDS
 
 
 @dataclass(frozen=True)
@@ -611,80 +698,60 @@ class TickAssembler:
         for b, nc in zip(self.bogies, counts):
             if codec.layouts[b].n_channels != nc:
                 raise ValueError(f"codec bogie {b} has {codec.layouts[b].n_channels} channels, vehicle {nc}")
-        self.ncol = np.array(counts, dtype=np.int64)
-        self.col0 = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         self.n_channels = int(sum(counts))
         self.max_nch = int(max(counts))
-        self._kernel = _assemble if use_jit else _python_twin()
-        self._decode = _classify_decode if use_jit else _classify_decode.py_func
-        self._fids = self.frame_ids.astype(np.int64)
-        self._dids = np.array([codec.layouts[b].data_id for b in self.bogies], np.int64)
-        self._scale = np.zeros((nb, self.max_nch))
-        for bi, b in enumerate(self.bogies):
-            self._scale[bi, : self.ncol[bi]] = codec.layouts[b].scale
-        self._crc_table = CRC_TABLE.astype(np.int64)
-        self._tables = FrameTables(self._fids, self._dids, self._scale, self._crc_table,
-                                   bus_counts=np.zeros(N_BUS_COUNTS, np.int64),
-                                   bad_counts=np.zeros(len(BAD_REASONS) + 1, np.int64))
+        twins = None if use_jit else _python_twins()
+        self._kernel = _assemble if use_jit else twins["_assemble"]
+        self._push_kernel = _push_frames if use_jit else twins["_push_frames"]
+        self._arrival_span = _arrival_span if use_jit else twins["_arrival_span"]
+        self._decode = _classify_decode if use_jit else twins["_classify_decode"]
         R = s.ring_ticks
-        istate = np.zeros(5, np.int64)
-        istate[_RESET_PENDING] = 1  # the first block starts the stream: filters start from scratch
-        fstate = np.zeros(3, np.float64)
-        fstate[_SILENT_S] = s.silent_s
-        self.state = AssemblerState(
-            istate=istate,
-            fstate=fstate,
-            cnt=np.zeros(N_COUNT, np.int64),
-            cntb=np.zeros((N_COUNT_B, nb), np.int64),
-            params=np.array([R, s.wait_ticks, s.max_bridge_ticks, s.ahead_confirm_ticks, s.confirm_ticks], np.int64),
-            col0=self.col0,
-            ncol=self.ncol,
-            rate_hz=self.rate_hz,
-            last_values=np.full(self.n_channels, np.nan),
-            run_missing=np.zeros(nb, np.int64),
-            last_idx=np.full(nb, np.iinfo(np.int64).min, np.int64),
-            last_t=np.full(nb, -np.inf),
-            cand_valid=np.zeros(nb, np.int64),
-            cand_idx=np.zeros(nb, np.int64),
-            cand_t=np.zeros(nb, np.float64),
-            cand_status=np.zeros(nb, np.uint8),
-            cand_fault=np.zeros(nb, np.bool_),
-            cand_values=np.zeros((nb, self.max_nch), np.float64),
-            cand_arr=np.zeros(nb, np.float64),
-            ring_values=np.zeros((R, self.n_channels), np.float64),
-            ring_present=np.zeros((R, nb), np.uint8),
-            ring_status=np.zeros((R, nb), np.uint8),
-            ring_emitted_idx=np.full(R, -1, np.int64),
-            ring_emitted_valid=np.zeros((R, nb), np.bool_),
-            ring_arrival=np.full(R, np.inf),
-            arrival_by_index=np.full(ARRIVAL_TICKS, np.inf),
-        )
+        cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
+        self._specs = lambda n: _field_specs(nb, self.n_channels, self.max_nch, R, cap, n)
+        self._layout = np.zeros((N_FIELDS, 3), np.int64)
+        self._bufs = _pack(self._specs(0), self._layout, range(F_S_EXPECTED))  # int64, float64, uint8, bool
+        ibuf, fbuf, ubuf, bbuf = self._bufs
+        # numpy views of the packed buffers, carved by the kernels' own code (plain Python)
+        carve = _python_twins()
+        self.state = carve["_state_views"](ibuf, fbuf, ubuf, bbuf, self._layout)
+        self._out = carve["_output_views"](ibuf, fbuf, ubuf, bbuf, self._layout)
+        self._tables = carve["_table_views"](ibuf, fbuf, self._layout)
+        self._carve_scratch = carve["_scratch_views"]
+        st, tab = self.state, self._tables
+        st.ncol[:] = counts
+        st.col0[:] = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self.ncol, self.col0 = st.ncol, st.col0
+        tab.frame_ids[:] = self.frame_ids
+        tab.data_ids[:] = [codec.layouts[b].data_id for b in self.bogies]
+        for bi, b in enumerate(self.bogies):
+            tab.scale[bi, : self.ncol[bi]] = codec.layouts[b].scale
+        tab.crc_table[:] = CRC_TABLE
+        self._fids, self._dids, self._scale, self._crc_table = tab.frame_ids, tab.data_ids, tab.scale, tab.crc_table
+        st.istate[_RESET_PENDING] = 1  # the first block starts the stream: filters start from scratch
+        st.fstate[_SILENT_S] = s.silent_s
+        st.fstate[_RATE_HZ] = self.rate_hz
+        st.params[:] = [R, s.wait_ticks, s.max_bridge_ticks, s.ahead_confirm_ticks, s.confirm_ticks]
+        st.last_values[:] = np.nan
+        st.last_idx[:] = np.iinfo(np.int64).min
+        st.last_t[:] = -np.inf
+        st.ring_emitted_idx[:] = -1
+        st.ring_arrival[:] = np.inf
+        st.arrival_by_index[:] = np.inf
         self._other_buses: dict[int, int] = {}
         self.frames_total = 0
-        self._push_kernel = _push_frames if use_jit else _python_twin_push()
-        self._arrival_span = _arrival_span if use_jit else _arrival_span.py_func
         self._no_exp = np.zeros(0, np.int64)
-        cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
-        self._out = TickOutputs(
-            np.empty(cap, np.int64),
-            np.empty((cap, self.n_channels), np.float64),
-            np.empty((cap, nb), np.bool_),
-            np.empty((cap, nb), np.uint8),
-            np.empty(cap, np.bool_),
-        )
-        self._cuts = np.zeros(cap + 1, np.int64)
+        self._cuts = self._out.cuts
+        self._assemble_args = (*self._bufs, self._layout)  # the assemble kernel's arguments after the frames
         self._grow_scratch(1024)
         self.pushed_head: int | None = None  # head_index after the last push (from the kernel)
 
     def _grow_scratch(self, n: int) -> None:
         """Per-frame scratch of the push kernel, for batches of up to ``n`` frames."""
         self._scap = int(n)
-        self._scratch = FrameScratch(np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
-                                     np.zeros(n, np.int64), np.zeros(n, np.uint8),
-                                     np.empty((n, self.max_nch), np.float64), np.empty(n, np.float64),
-                                     np.empty(n, np.float64), np.empty(n, np.bool_))
-        # the push kernel's arguments after the batch (see _push_frames), flattened once
-        self._push_args = (*self._tables, *self._scratch, *self.state, *self._out, self._cuts)
+        self._sbufs = _pack(self._specs(self._scap), self._layout, range(F_S_EXPECTED, N_FIELDS))
+        self._scratch = self._carve_scratch(*self._sbufs, self._layout)
+        # the push kernel's arguments after the batch (see _push_frames)
+        self._push_args = (*self._bufs, *self._sbufs, self._layout)
 
     @property
     def arrival_by_index(self) -> np.ndarray:
@@ -820,7 +887,7 @@ class TickAssembler:
         istate = self.state.istate
         while True:
             k, m = self._kernel(bogie[start:], counter[start:], t[start:], vals[start:], status[start:], fault[start:],
-                                arr[start:], flush, *self.state, *o)
+                                arr[start:], flush, *self._assemble_args)
             blocks.extend(_split(o.idx[:m], o.values[:m], o.valid[:m], o.status[:m], o.reset[:m]))
             start += k
             if start >= n and not (flush and istate[_NEXT] <= istate[_HEAD] and istate[_HAVE_HEAD]):
