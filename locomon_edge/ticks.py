@@ -109,28 +109,62 @@ _DTYPES = (np.int64, np.float64, np.uint8, np.bool_)
 N_FIELDS = 46
 
 
-def _field_specs(nb: int, n_ch: int, max_nch: int, ring: int, cap: int, n: int) -> tuple:
-    """(buffer, shape) of each row of the layout table, for ``nb`` bogies, ``n_ch`` channels
-    of all bogies (``max_nch`` of the largest bogie), a ring of ``ring`` ticks, outputs for
-    ``cap`` ticks and scratch for ``n`` frames. What each field means: the named tuples below."""
-    return (
+def _field_specs(nb: int, n_ch: int, max_nch: int, ring: int, cap: int, n: int) -> dict:
+    """Row of the layout table -> (buffer, shape), for ``nb`` bogies, ``n_ch`` channels of all
+    bogies (``max_nch`` of the largest bogie), a ring of ``ring`` ticks, outputs for ``cap``
+    ticks and scratch for ``n`` frames. What each field holds: the named tuples below."""
+    return {
         # AssemblerState
-        (I64, (5,)), (F64, (4,)), (I64, (N_COUNT,)), (I64, (N_COUNT_B, nb)), (I64, (5,)),
-        (I64, (nb,)), (I64, (nb,)), (F64, (n_ch,)), (I64, (nb,)), (I64, (nb,)),
-        (F64, (nb,)), (I64, (nb,)), (I64, (nb,)), (F64, (nb,)), (U8, (nb,)), (BOOL, (nb,)),
-        (F64, (nb, max_nch)), (F64, (nb,)),
-        (F64, (ring, n_ch)), (U8, (ring, nb)), (U8, (ring, nb)), (I64, (ring,)), (BOOL, (ring, nb)),
-        (F64, (ring,)), (F64, (ARRIVAL_TICKS,)),
+        F_ISTATE: (I64, (5,)),
+        F_FSTATE: (F64, (4,)),
+        F_CNT: (I64, (N_COUNT,)),
+        F_CNTB: (I64, (N_COUNT_B, nb)),
+        F_PARAMS: (I64, (5,)),
+        F_COL0: (I64, (nb,)),
+        F_NCOL: (I64, (nb,)),
+        F_LAST_VALUES: (F64, (n_ch,)),
+        F_RUN_MISSING: (I64, (nb,)),
+        F_LAST_IDX: (I64, (nb,)),
+        F_LAST_T: (F64, (nb,)),
+        F_CAND_VALID: (I64, (nb,)),
+        F_CAND_IDX: (I64, (nb,)),
+        F_CAND_T: (F64, (nb,)),
+        F_CAND_STATUS: (U8, (nb,)),
+        F_CAND_FAULT: (BOOL, (nb,)),
+        F_CAND_VALUES: (F64, (nb, max_nch)),
+        F_CAND_ARR: (F64, (nb,)),
+        F_RING_VALUES: (F64, (ring, n_ch)),
+        F_RING_PRESENT: (U8, (ring, nb)),
+        F_RING_STATUS: (U8, (ring, nb)),
+        F_RING_EMITTED_IDX: (I64, (ring,)),
+        F_RING_EMITTED_VALID: (BOOL, (ring, nb)),
+        F_RING_ARRIVAL: (F64, (ring,)),
+        F_ARRIVAL_BY_INDEX: (F64, (ARRIVAL_TICKS,)),
         # TickOutputs
-        (I64, (cap,)), (F64, (cap, n_ch)), (BOOL, (cap, nb)), (U8, (cap, nb)), (BOOL, (cap,)),
-        (I64, (cap + 1,)),
+        F_OUT_IDX: (I64, (cap,)),
+        F_OUT_VALUES: (F64, (cap, n_ch)),
+        F_OUT_VALID: (BOOL, (cap, nb)),
+        F_OUT_STATUS: (U8, (cap, nb)),
+        F_OUT_RESET: (BOOL, (cap,)),
+        F_OUT_CUTS: (I64, (cap + 1,)),
         # FrameTables
-        (I64, (nb,)), (I64, (nb,)), (F64, (nb, max_nch)), (I64, (256,)), (I64, (N_BUS_COUNTS,)),
-        (I64, (len(BAD_REASONS) + 1,)),
-        # FrameScratch
-        (I64, (n,)), (I64, (n,)), (I64, (n,)), (I64, (n,)), (U8, (n,)), (F64, (n, max_nch)),
-        (F64, (n,)), (F64, (n,)), (BOOL, (n,)),
-    )
+        F_FRAME_IDS: (I64, (nb,)),
+        F_DATA_IDS: (I64, (nb,)),
+        F_SCALE: (F64, (nb, max_nch)),
+        F_CRC_TABLE: (I64, (256,)),
+        F_BUS_COUNTS: (I64, (N_BUS_COUNTS,)),
+        F_BAD_COUNTS: (I64, (len(BAD_REASONS) + 1,)),
+        # FrameScratch (in the scratch buffers)
+        F_S_EXPECTED: (I64, (n,)),
+        F_S_BOGIE: (I64, (n,)),
+        F_S_REASON: (I64, (n,)),
+        F_S_COUNTER: (I64, (n,)),
+        F_S_STATUS: (U8, (n,)),
+        F_S_VALUES: (F64, (n, max_nch)),
+        F_S_T: (F64, (n,)),
+        F_S_ARRIVAL: (F64, (n,)),
+        F_S_FAULT: (BOOL, (n,)),
+    }
 
 
 def _pack(specs, lay: np.ndarray, rows: range) -> tuple[np.ndarray, ...]:
@@ -580,8 +614,8 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
             sc.expected[i] = exp[i]
         else:
             sc.expected[i] = exp_scalar
-    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], sc.expected[:n], data, tab.frame_ids, tab.data_ids, tab.scale, st.ncol, tab.crc_table,
-                     sc.bogie, sc.reason, sc.counter, sc.status, sc.values)
+    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], sc.expected[:n], data, tab.frame_ids, tab.data_ids,
+                     tab.scale, st.ncol, tab.crc_table, sc.bogie, sc.reason, sc.counter, sc.status, sc.values)
     g = 0
     nc = sc.values.shape[1]
     for i in range(n):
@@ -655,10 +689,27 @@ def _python_twins() -> dict:
     return env
 
 
-# the layout table's rows follow the named tuples' fields (the views are carved in that order)
-assert [len(g._fields) for g in (AssemblerState, TickOutputs, FrameTables, FrameScratch)] == [
-    F_OUT_IDX, F_FRAME_IDS - F_OUT_IDX, F_S_EXPECTED - F_FRAME_IDS, N_FIELDS - F_S_EXPECTED]
-assert len(_field_specs(1, 1, 1, 1, 1, 1)) == N_FIELDS
+def _check_layout() -> None:
+    """The carving code and the layout agree: each named-tuple field is the view of its own
+    row (the F_* name of the field, its buffer, offset and shape), on a layout of distinct sizes."""
+    groups = ((AssemblerState, "F_"), (TickOutputs, "F_OUT_"), (FrameTables, "F_"), (FrameScratch, "F_S_"))
+    rows = [globals()[prefix + name.upper()] for g, prefix in groups for name in g._fields]
+    assert rows == list(range(N_FIELDS)), "layout rows out of the named tuples' field order"
+    specs = _field_specs(2, 5, 3, 7, 11, 13)
+    assert sorted(specs) == rows
+    lay = np.zeros((N_FIELDS, 3), np.int64)
+    bufs, sbufs = _pack(specs, lay, range(F_S_EXPECTED)), _pack(specs, lay, range(F_S_EXPECTED, N_FIELDS))
+    tw = _python_twins()
+    views = (*tw["_state_views"](*bufs, lay), *tw["_output_views"](*bufs, lay), *tw["_table_views"](bufs[I64],
+             bufs[F64], lay), *tw["_scratch_views"](*sbufs, lay))
+    for f, v in enumerate(views):
+        kind, shape = specs[f]
+        buf = (bufs if f < F_S_EXPECTED else sbufs)[kind]
+        offset = (v.__array_interface__["data"][0] - buf.__array_interface__["data"][0]) // buf.itemsize
+        assert v.dtype == buf.dtype and v.shape == shape and offset == lay[f, L_OFF], f"layout row {f}"
+
+
+_check_layout()
 
 
 @dataclass(frozen=True)
