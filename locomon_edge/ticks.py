@@ -311,7 +311,7 @@ def _scratch_views(sibuf, sfbuf, subuf, sbbuf, lay):
                         _vec(sfbuf, lay, F_S_T), _vec(sfbuf, lay, F_S_ARRIVAL), _vec(sbbuf, lay, F_S_FAULT))
 
 
-@njit(cache=True)
+@njit(inline="always", cache=True)  # once per tick: a call would pass every view of st and out
 def _emit_one(st, out, n_out):
     """Emit tick ``st.istate[_NEXT]`` (``st`` an :class:`AssemblerState`) into the outputs ``out``
     (:class:`TickOutputs`), or skip it. Returns the new n_out. The tick's earliest frame arrival
@@ -399,11 +399,18 @@ def _assemble_frames(bogie, counter, t, vals, status, fault, arr, flush, st, out
     the outputs have room; returns (frames consumed, ticks written). ``arr`` is each frame's
     arrival time (the latency clock); a tick keeps the earliest of its frames'. ``st``: the
     :class:`AssemblerState`, ``out``: the :class:`TickOutputs`."""
-    R = st.params[_P_RING]
-    wait = st.params[_P_WAIT]
-    max_bridge = st.params[_P_MAX_BRIDGE]
-    ahead = st.params[_P_AHEAD]
-    confirm = st.params[_P_CONFIRM]
+    # the views out of the tuples once, before the loops (not once per use inside them)
+    istate, fstate, params, cnt, cntb = st.istate, st.fstate, st.params, st.cnt, st.cntb
+    col0, ncol, last_idx, last_t = st.col0, st.ncol, st.last_idx, st.last_t
+    cand_valid, cand_idx, cand_t, cand_status = st.cand_valid, st.cand_idx, st.cand_t, st.cand_status
+    cand_fault, cand_values, cand_arr = st.cand_fault, st.cand_values, st.cand_arr
+    ring_values, ring_present, ring_status = st.ring_values, st.ring_present, st.ring_status
+    ring_emitted_idx, ring_emitted_valid, ring_arrival = st.ring_emitted_idx, st.ring_emitted_valid, st.ring_arrival
+    R = params[_P_RING]
+    wait = params[_P_WAIT]
+    max_bridge = params[_P_MAX_BRIDGE]
+    ahead = params[_P_AHEAD]
+    confirm = params[_P_CONFIRM]
     cap = out.idx.shape[0]
     n = bogie.shape[0]
     n_out = 0
@@ -413,119 +420,119 @@ def _assemble_frames(bogie, counter, t, vals, status, fault, arr, flush, st, out
             break
         b = bogie[k]
         c = counter[k]
-        if st.istate[_HAVE_HEAD] == 0:
-            st.istate[_HAVE_HEAD] = 1
-            st.istate[_HEAD] = c
-            st.istate[_NEXT] = c
-            st.fstate[_T_HEAD] = t[k]
-            st.fstate[_T_LATEST] = t[k]
-            for bb in range(st.last_t.shape[0]):
-                st.last_t[bb] = t[k]  # every bus gets silent_s to show up
+        if istate[_HAVE_HEAD] == 0:
+            istate[_HAVE_HEAD] = 1
+            istate[_HEAD] = c
+            istate[_NEXT] = c
+            fstate[_T_HEAD] = t[k]
+            fstate[_T_LATEST] = t[k]
+            for bb in range(last_t.shape[0]):
+                last_t[bb] = t[k]  # every bus gets silent_s to show up
             idx = c
         else:
-            e = st.istate[_HEAD] + np.int64(np.round((t[k] - st.fstate[_T_HEAD]) * st.fstate[_RATE_HZ]))
+            e = istate[_HEAD] + np.int64(np.round((t[k] - fstate[_T_HEAD]) * fstate[_RATE_HZ]))
             d = (c - e) % 65536
             if d >= 32768:
                 d -= 65536
             idx = e + d
         # up to two frames to accept: a confirmed candidate, then this one
         n_acc = 1
-        if st.cand_valid[b] != 0 and idx > st.cand_idx[b] and idx - st.cand_idx[b] <= confirm:
+        if cand_valid[b] != 0 and idx > cand_idx[b] and idx - cand_idx[b] <= confirm:
             n_acc = 2  # the held frame is confirmed by its follower
-        elif idx > st.istate[_HEAD] + ahead:
+        elif idx > istate[_HEAD] + ahead:
             # too far ahead of the head: hold it as this bus's candidate until a follower confirms
             # it (a held candidate that was never confirmed counts as a counter jump)
-            if st.cand_valid[b] != 0:
-                st.cnt[C_COUNTER_JUMP] += 1
-            st.cand_valid[b] = 1
-            st.cand_idx[b] = idx
-            st.cand_t[b] = t[k]
-            st.cand_status[b] = status[k]
-            st.cand_fault[b] = fault[k]
-            st.cand_arr[b] = arr[k]
-            for j in range(st.ncol[b]):
-                st.cand_values[b, j] = vals[k, j]
+            if cand_valid[b] != 0:
+                cnt[C_COUNTER_JUMP] += 1
+            cand_valid[b] = 1
+            cand_idx[b] = idx
+            cand_t[b] = t[k]
+            cand_status[b] = status[k]
+            cand_fault[b] = fault[k]
+            cand_arr[b] = arr[k]
+            for j in range(ncol[b]):
+                cand_values[b, j] = vals[k, j]
             k += 1
             continue
-        elif st.cand_valid[b] != 0:
-            st.cnt[C_COUNTER_JUMP] += 1
-            st.cand_valid[b] = 0
+        elif cand_valid[b] != 0:
+            cnt[C_COUNTER_JUMP] += 1
+            cand_valid[b] = 0
         for a in range(n_acc):
             if n_acc == 2 and a == 0:
-                fi = st.cand_idx[b]
-                ft = st.cand_t[b]
-                fs = st.cand_status[b]
-                ff = st.cand_fault[b]
-                fa = st.cand_arr[b]
+                fi = cand_idx[b]
+                ft = cand_t[b]
+                fs = cand_status[b]
+                ff = cand_fault[b]
+                fa = cand_arr[b]
             else:
                 fi = idx
                 ft = t[k]
                 fs = status[k]
                 ff = fault[k]
                 fa = arr[k]
-            if fi < st.istate[_NEXT]:
+            if fi < istate[_NEXT]:
                 slot = fi % R
-                if st.ring_emitted_idx[slot] == fi and st.ring_emitted_valid[slot, b]:
-                    st.cnt[C_DUPLICATE] += 1
+                if ring_emitted_idx[slot] == fi and ring_emitted_valid[slot, b]:
+                    cnt[C_DUPLICATE] += 1
                 else:
-                    st.cnt[C_LATE] += 1
+                    cnt[C_LATE] += 1
                 continue
-            if fi > st.istate[_HEAD]:
-                st.istate[_HEAD] = fi
-                st.fstate[_T_HEAD] = ft
-            if ft > st.fstate[_T_LATEST]:
-                st.fstate[_T_LATEST] = ft
-            if ft > st.last_t[b]:
-                st.last_t[b] = ft
-            while st.istate[_NEXT] <= st.istate[_HEAD] - (R - 2 * wait - 2):  # ring capacity
+            if fi > istate[_HEAD]:
+                istate[_HEAD] = fi
+                fstate[_T_HEAD] = ft
+            if ft > fstate[_T_LATEST]:
+                fstate[_T_LATEST] = ft
+            if ft > last_t[b]:
+                last_t[b] = ft
+            while istate[_NEXT] <= istate[_HEAD] - (R - 2 * wait - 2):  # ring capacity
                 n_out = _emit_one(st, out, n_out)
             slot = fi % R
-            if st.ring_present[slot, b] != 0:
-                st.cnt[C_DUPLICATE] += 1
+            if ring_present[slot, b] != 0:
+                cnt[C_DUPLICATE] += 1
                 continue
-            if fi < st.last_idx[b]:
-                st.cnt[C_OUT_OF_ORDER] += 1
+            if fi < last_idx[b]:
+                cnt[C_OUT_OF_ORDER] += 1
             else:
-                st.last_idx[b] = fi
-            c0 = st.col0[b]
-            for j in range(st.ncol[b]):
+                last_idx[b] = fi
+            c0 = col0[b]
+            for j in range(ncol[b]):
                 if n_acc == 2 and a == 0:
-                    st.ring_values[slot, c0 + j] = st.cand_values[b, j]
+                    ring_values[slot, c0 + j] = cand_values[b, j]
                 else:
-                    st.ring_values[slot, c0 + j] = vals[k, j]
-            st.ring_status[slot, b] = fs
-            if fa < st.ring_arrival[slot]:
-                st.ring_arrival[slot] = fa
+                    ring_values[slot, c0 + j] = vals[k, j]
+            ring_status[slot, b] = fs
+            if fa < ring_arrival[slot]:
+                ring_arrival[slot] = fa
             if ff:
-                st.ring_present[slot, b] = 2
-                st.cntb[CB_FAULT, b] += 1
+                ring_present[slot, b] = 2
+                cntb[CB_FAULT, b] += 1
             else:
-                st.ring_present[slot, b] = 1
-                st.cntb[CB_FRAMES_OK, b] += 1
+                ring_present[slot, b] = 1
+                cntb[CB_FRAMES_OK, b] += 1
         if n_acc == 2:
-            st.cand_valid[b] = 0
+            cand_valid[b] = 0
         # emit every tick that is ready: each bogie's frame is there, or that bogie has moved
         # ``wait`` ticks past it (the frame is lost: a bus delivers in order), or has been
         # silent for ``silent_s`` of arrival time (it no longer holds back the others)
-        nb = st.ring_present.shape[1]
-        while st.istate[_NEXT] <= st.istate[_HEAD]:
-            i = st.istate[_NEXT]
+        nb = ring_present.shape[1]
+        while istate[_NEXT] <= istate[_HEAD]:
+            i = istate[_NEXT]
             slot = i % R
             ready = True
             for bb in range(nb):
-                if (st.ring_present[slot, bb] == 0 and st.last_idx[bb] < i + wait
-                        and st.fstate[_T_LATEST] - st.last_t[bb] <= st.fstate[_SILENT_S]):
+                if (ring_present[slot, bb] == 0 and last_idx[bb] < i + wait
+                        and fstate[_T_LATEST] - last_t[bb] <= fstate[_SILENT_S]):
                     ready = False
             if not ready:
                 break
             n_out = _emit_one(st, out, n_out)
         k += 1
-    if flush and k == n and st.istate[_HAVE_HEAD] != 0:
-        for bb in range(st.cand_valid.shape[0]):
-            if st.cand_valid[bb] != 0:
-                st.cnt[C_COUNTER_JUMP] += 1
-                st.cand_valid[bb] = 0
-        while st.istate[_NEXT] <= st.istate[_HEAD] and n_out < cap:
+    if flush and k == n and istate[_HAVE_HEAD] != 0:
+        for bb in range(cand_valid.shape[0]):
+            if cand_valid[bb] != 0:
+                cnt[C_COUNTER_JUMP] += 1
+                cand_valid[bb] = 0
+        while istate[_NEXT] <= istate[_HEAD] and n_out < cap:
             n_out = _emit_one(st, out, n_out)
     return k, n_out
 
@@ -601,43 +608,48 @@ def _push_frames(ts, channel, arb, is_fd, dlc, flags, data, exp, exp_scalar, arr
     out = _output_views(ibuf, fbuf, ubuf, bbuf, lay)
     tab = _table_views(ibuf, fbuf, lay)
     sc = _scratch_views(sibuf, sfbuf, subuf, sbbuf, lay)
+    # the views out of the tuples once, before the loops (not once per use inside them)
+    frame_ids, data_ids, scale, crc_table = tab.frame_ids, tab.data_ids, tab.scale, tab.crc_table
+    bus_counts, bad_counts = tab.bus_counts, tab.bad_counts
+    s_expected, s_bogie, s_reason, s_counter = sc.expected, sc.bogie, sc.reason, sc.counter
+    s_status, s_values, s_t, s_arrival, s_fault = sc.status, sc.values, sc.t, sc.arrival, sc.fault
     n = ts.shape[0]
-    nbus = tab.bus_counts.shape[0]
+    nbus = bus_counts.shape[0]
     other = 0
     for i in range(n):
         c = np.int64(channel[i]) + 1
         if c >= 0 and c < nbus:
-            tab.bus_counts[c] += 1
+            bus_counts[c] += 1
         else:
             other += 1
         if exp.shape[0] == n:
-            sc.expected[i] = exp[i]
+            s_expected[i] = exp[i]
         else:
-            sc.expected[i] = exp_scalar
-    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], sc.expected[:n], data, tab.frame_ids, tab.data_ids,
-                     tab.scale, st.ncol, tab.crc_table, sc.bogie, sc.reason, sc.counter, sc.status, sc.values)
+            s_expected[i] = exp_scalar
+    _classify_decode(arb[:n], dlc[:n], is_fd[:n], flags[:n], s_expected[:n], data, frame_ids, data_ids,
+                     scale, st.ncol, crc_table, s_bogie, s_reason, s_counter, s_status, s_values)
     g = 0
-    nc = sc.values.shape[1]
+    nc = s_values.shape[1]
     for i in range(n):
-        r = sc.reason[i]
+        r = s_reason[i]
         if r != 0:
-            tab.bad_counts[r] += 1
+            bad_counts[r] += 1
             continue
         if g != i:
-            sc.bogie[g] = sc.bogie[i]
-            sc.counter[g] = sc.counter[i]
-            sc.status[g] = sc.status[i]
+            s_bogie[g] = s_bogie[i]
+            s_counter[g] = s_counter[i]
+            s_status[g] = s_status[i]
             for j in range(nc):
-                sc.values[g, j] = sc.values[i, j]
-        sc.t[g] = ts[i]
-        sc.arrival[g] = arr0 + arr_per_s * ts[i]
-        sc.fault[g] = (sc.status[g] & FAULT_BITS) != 0
+                s_values[g, j] = s_values[i, j]
+        s_t[g] = ts[i]
+        s_arrival[g] = arr0 + arr_per_s * ts[i]
+        s_fault[g] = (s_status[g] & FAULT_BITS) != 0
         g += 1
     k = 0
     m = 0
     if g > 0:
-        k, m = _assemble_frames(sc.bogie[:g], sc.counter[:g], sc.t[:g], sc.values[:g], sc.status[:g],
-                                sc.fault[:g], sc.arrival[:g], False, st, out)
+        k, m = _assemble_frames(s_bogie[:g], s_counter[:g], s_t[:g], s_values[:g], s_status[:g], s_fault[:g],
+                                s_arrival[:g], False, st, out)
     nblk = _cut_blocks(out.idx, out.reset, m, out.cuts)
     first_reset = m > 0 and out.reset[0]
     head = st.istate[_HEAD] if st.istate[_HAVE_HEAD] != 0 else np.int64(-1)
