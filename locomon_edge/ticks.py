@@ -763,23 +763,23 @@ class TickAssembler:
                 raise ValueError(f"codec bogie {b} has {codec.layouts[b].n_channels} channels, vehicle {nc}")
         self.n_channels = int(sum(counts))
         self.max_nch = int(max(counts))
-        twins = None if use_jit else _python_twins()
+        twins = _python_twins()  # plain-Python kernels: use_jit=False, and carving the views below
         self._kernel = _assemble if use_jit else twins["_assemble"]
         self._push_kernel = _push_frames if use_jit else twins["_push_frames"]
         self._arrival_span = _arrival_span if use_jit else twins["_arrival_span"]
         self._decode = _classify_decode if use_jit else twins["_classify_decode"]
         R = s.ring_ticks
         cap = 8192 + s.ring_ticks + s.max_bridge_ticks + 2 + s.wait_ticks
-        self._specs = lambda n: _field_specs(nb, self.n_channels, self.max_nch, R, cap, n)
+        self._dims = (nb, self.n_channels, self.max_nch, R, cap)  # _field_specs but the scratch size
         self._layout = np.zeros((N_FIELDS, 3), np.int64)
-        self._bufs = _pack(self._specs(0), self._layout, range(F_S_EXPECTED))  # int64, float64, uint8, bool
+        # the four buffers (int64, float64, uint8, bool) of everything but the scratch
+        self._bufs = _pack(_field_specs(*self._dims, 0), self._layout, range(F_S_EXPECTED))
         ibuf, fbuf, ubuf, bbuf = self._bufs
-        # numpy views of the packed buffers, carved by the kernels' own code (plain Python)
-        carve = _python_twins()
-        self.state = carve["_state_views"](ibuf, fbuf, ubuf, bbuf, self._layout)
-        self._out = carve["_output_views"](ibuf, fbuf, ubuf, bbuf, self._layout)
-        self._tables = carve["_table_views"](ibuf, fbuf, self._layout)
-        self._carve_scratch = carve["_scratch_views"]
+        # numpy views of the packed buffers, carved by the kernels' own code
+        self.state = twins["_state_views"](ibuf, fbuf, ubuf, bbuf, self._layout)
+        self._out = twins["_output_views"](ibuf, fbuf, ubuf, bbuf, self._layout)
+        self._tables = twins["_table_views"](ibuf, fbuf, self._layout)
+        self._carve_scratch = twins["_scratch_views"]
         st, tab = self.state, self._tables
         st.ncol[:] = counts
         st.col0[:] = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -811,7 +811,7 @@ class TickAssembler:
     def _grow_scratch(self, n: int) -> None:
         """Per-frame scratch of the push kernel, for batches of up to ``n`` frames."""
         self._scap = int(n)
-        self._sbufs = _pack(self._specs(self._scap), self._layout, range(F_S_EXPECTED, N_FIELDS))
+        self._sbufs = _pack(_field_specs(*self._dims, self._scap), self._layout, range(F_S_EXPECTED, N_FIELDS))
         self._scratch = self._carve_scratch(*self._sbufs, self._layout)
         # the push kernel's arguments after the batch (see _push_frames)
         self._push_args = (*self._bufs, *self._sbufs, self._layout)
