@@ -383,3 +383,11 @@ def test_the_walk_sees_function_level_and_relative_imports(tmp_path):
     assert ("shell.x", "numba") in found
     assert ("analyze", "cab.cli") in found
     assert ("check_config", "shell.x") in found
+
+
+def test_no_sys_path_edits_in_the_package_or_the_tools():
+    """A script under tools/ finds its siblings through sys.path[0] and the package through the
+    documented editable install; nothing edits sys.path."""
+    hits = [f"{p.relative_to(ROOT)}:{i}" for base in (PACKAGE, TOOLS) for p in sorted(base.rglob("*.py"))
+            for i, line in enumerate(p.read_text().splitlines(), 1) if "sys.path" in line]
+    assert not hits, hits
