@@ -87,5 +87,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def cab_main(argv: list[str] | None = None) -> int:
+    """The ``locomon-cab`` console script: ``locomon-edge cab ARGS``."""
+    return main(["cab", *(sys.argv[1:] if argv is None else argv)])
+
+
+def depot_main(argv: list[str] | None = None) -> int:
+    """The ``locomon-depot`` console script: ``locomon-edge depot ARGS``."""
+    return main(["depot", *(sys.argv[1:] if argv is None else argv)])
+
+
 if __name__ == "__main__":
     sys.exit(main())
