@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from ..dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
@@ -44,16 +45,106 @@ T_NP, T_NK, T_QOUT, T_RLS_OFF, T_PAR_OFF, T_KN_OFF, T_ACC_OFF, T_COL_OFF, T_COL_
 T_N = 9
 
 
+
+# ----------------------------------------------------------------------------------------
+# The kernel's arrays, packed
+#
+# The tables and counters :class:`~locomon_edge.core.fused.FusedStep` owns live in two flat
+# buffers, ``ibuf`` (int64) and ``fbuf`` (float64). The layout table ``lay`` (int64, one row per
+# field, rows F_*) says where each field is: ``lay[f, L_OFF]`` its offset in its buffer,
+# ``lay[f, L_ROWS]`` and ``lay[f, L_COLS]`` its shape (L_COLS 1 for a vector). The kernel carves
+# the fields as views (:func:`_vec`, :func:`_mat`, inlined, so that carving costs no call); the
+# Python side holds numpy views of the same memory, carved by the same code. The state the core
+# and its chains own (held values, filter states, RLS states, known-term sums, compliance
+# histories) stays in their own arrays: the checkpoint reads and writes them there. So the kernel
+# takes 15 arrays: numba's dispatcher unboxes every array argument on each call.
+
+L_OFF, L_ROWS, L_COLS = range(3)  # columns of the layout table
+I64, F64 = range(2)  # the buffers by dtype
+DTYPES = (np.int64, np.float64)
+
+# rows of the layout table: ibuf (tables, then counters), then fbuf
+(F_USED_CH, F_M_PTR, F_M_COL, F_A_PTR, F_A_COL, F_G_PTR, F_G_COL, F_NEED_BUS, F_COL_IDX, F_TAB, F_PAR_Q,
+ F_KN_Q, F_COMP_MOD, F_COMP_HOFF, F_COMP_Q, F_COMP_SLOT, F_CTR, F_SINCE_BAD, F_GAP_RUN, F_USED,
+ F_M_DAT, F_A_DAT, F_G_DAT, F_SOS, F_ZI, F_INTEG, F_HP, F_GSOS, F_PAR_SCALE, F_INERTIA, F_LAM, F_COMP_C,
+ F_COMP_K) = range(33)
+N_FIELDS = 33
+FIELD_KIND = (I64,) * 20 + (F64,) * 13  # the buffer of each row
+FIELD_NDIM = tuple(2 if f in (F_NEED_BUS, F_TAB, F_SOS, F_ZI, F_GSOS) else 1 for f in range(N_FIELDS))
+
+
+def pack(fields: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ibuf, fbuf, lay) holding ``fields`` (row -> array of its row's dtype and number of
+    dimensions, every row once), laid out one after the other in their buffers."""
+    assert sorted(fields) == list(range(N_FIELDS)), "pack: every layout row once"
+    lay = np.zeros((N_FIELDS, 3), np.int64)
+    size = [0, 0]
+    for f in range(N_FIELDS):
+        a = np.asarray(fields[f])
+        assert a.ndim == FIELD_NDIM[f], f"pack: layout row {f} has {a.ndim} dimensions"
+        r, c = (a.shape[0], 1) if a.ndim == 1 else a.shape
+        k = FIELD_KIND[f]
+        lay[f, L_OFF], lay[f, L_ROWS], lay[f, L_COLS] = size[k], r, c
+        size[k] += r * c
+    bufs = tuple(np.zeros(size[k], DTYPES[k]) for k in range(2))
+    for f in range(N_FIELDS):
+        o, n = lay[f, L_OFF], lay[f, L_ROWS] * lay[f, L_COLS]
+        bufs[FIELD_KIND[f]][o:o + n] = np.asarray(fields[f]).reshape(-1)
+    return bufs[I64], bufs[F64], lay
+
+
+@njit(inline="always", cache=True)
+def _vec(buf, lay, f):
+    """Field ``f`` of the layout table: a vector view of its buffer."""
+    o = lay[f, L_OFF]
+    return buf[o:o + lay[f, L_ROWS]]
+
+
+@njit(inline="always", cache=True)
+def _mat(buf, lay, f):
+    """Field ``f`` of the layout table: a matrix view (L_ROWS x L_COLS) of its buffer."""
+    o = lay[f, L_OFF]
+    r = lay[f, L_ROWS]
+    c = lay[f, L_COLS]
+    return buf[o:o + r * c].reshape((r, c))
+
+
+def view(ibuf: np.ndarray, fbuf: np.ndarray, lay: np.ndarray, f: int) -> np.ndarray:
+    """Field ``f`` as a numpy view of its buffer, carved by the kernel's own code."""
+    buf = ibuf if FIELD_KIND[f] == I64 else fbuf
+    return (_vec if FIELD_NDIM[f] == 1 else _mat).py_func(buf, lay, f)
+
+
+def _check_layout() -> None:
+    """The rows, their buffers and the carving agree: on fields of distinct sizes, each view is
+    its own field's values, dtype and shape at its offset."""
+    rng = np.random.default_rng(0)
+    fields = {}
+    for f in range(N_FIELDS):
+        shape = (f + 1,) if FIELD_NDIM[f] == 1 else (f + 1, 3)
+        fields[f] = rng.integers(0, 1000, shape).astype(DTYPES[FIELD_KIND[f]])
+    ibuf, fbuf, lay = pack(fields)
+    for f in range(N_FIELDS):
+        v = view(ibuf, fbuf, lay, f)
+        buf = ibuf if FIELD_KIND[f] == I64 else fbuf
+        offset = (v.__array_interface__["data"][0] - buf.__array_interface__["data"][0]) // buf.itemsize
+        assert v.dtype == fields[f].dtype and np.array_equal(v, fields[f]) and offset == lay[f, L_OFF], \
+            f"layout row {f}"
+
+
+_check_layout()
+
 CHUNK_TICKS = 16  # ticks per pass of the products (measured: 16 ~1.5x faster than 32 or 12 on this core)
 
 
 def workspace_len(n_ticks: int, n_q: int, n_ang: int, n_ch: int, n_sec: int, n_gsec: int, per_tick: int,
                   n_used: int) -> int:
     """Floats of the kernel's workspace for a block of ``n_ticks`` (``per_tick`` = sum over
-    modules of n_params + n_known + 2; ``n_used`` channels through the chain)."""
+    modules of n_params + n_known + 2; ``n_used`` channels through the chain; 2 n_ticks of
+    them the estimators' scratch)."""
     fixed = 2 * n_sec * n_used + 6 * n_used + 2 * n_gsec * n_ang + 6 * n_ang + n_used + n_ang + n_ch
     chunk = CHUNK_TICKS * (3 * n_used + n_q + 3 * n_ang + 1)
-    return fixed + chunk + n_ticks * (per_tick + n_ch + 1)
+    return fixed + chunk + n_ticks * (per_tick + n_ch + 3)
 
 
 @njit(cache=True)
@@ -130,31 +221,63 @@ def known_accumulate(K, X, W, lam, k_used, acc):
 
 
 @njit(cache=True)
-def core_block(values, valid, reset, hold, used_ch,
-               m_ptr, m_col, m_dat, a_ptr, a_col, a_dat, g_ptr, g_col, g_dat,
-               sos, zi, sos_state, integ, hp, fo_state, gsos, gsos_state, gfo_state,
-               ctr, since_bad, gap_run, need_bus, col_idx, tab, par_q, par_scale, kn_q, inertia, lam,
-               known_acc, rls_flat, cw, work, used,
-               comp_mod, comp_hoff, comp_q, comp_slot, comp_c, comp_hist, comp_k):
+def core_block(values, valid, reset, hold, sos_state, fo_state, gsos_state, gfo_state, known_acc, rls_flat,
+               comp_hist, ibuf, fbuf, lay, work):
     """One block through the whole channel pipeline, all state in place (see module docstring).
 
     values (n, n_ch) SI with NaN = lost; valid (n, n_bus) bool; reset: restart the filters in
-    the steady state of the first held row; hold (n_ch,) last held values; used_ch (n_used,)
-    the channels through the chain. M as CSR (ptr, col, dat) over the chain's stacked slots
-    (col = k(row) n_used + used channel number: each quantity's one slot folded in), Q over
-    the channels, N over the gravity chain's stacked slots (col = k(row) n_ang + angle).
-    sos/zi/sos_state/integ/hp/fo_state: the main chain (MotionChain arrays, one channel per used
-    channel), gsos/gsos_state/gfo_state the gravity chain (0 sections: no gravity correction).
-    ctr (K_N,) int64 counters and settings; since_bad, gap_run (n_mod,) int64; need_bus (n_mod,
-    n_bus) bool; col_idx the channels each module reads (tab[m, T_COL_OFF:T_COL_END]); tab
-    (n_mod, T_N) module table; par_q/par_scale the modules' regressor quantities and scales,
-    kn_q their known terms; inertia, lam (n_mod,); known_acc flat (sum n_k n_p); rls_flat packed
-    RLS states at tab[m, T_RLS_OFF]; cw (>= 2 n) and work (:func:`workspace_len`) scratch. used
-    (n_mod,) receives the ticks each RLS used. Bearing compliance (core._compliant_xy): comp_mod
-    (n_mod,) the module's offset into comp_q/comp_slot/comp_c (-1: none), entries n_p column rows
-    (second derivatives; slot of the column, cx) then the motor's vertical acceleration (cy);
-    comp_hoff (n_mod,) offset of its (2, 2 n_p + 2) history in comp_hist; comp_k = (fs/2, fs^2).
-    Returns 0 (or the first negative RLS code)."""
+    the steady state of the first held row; hold (n_ch,) last held values; sos_state/fo_state
+    the main chain's states (MotionChain arrays, one channel per used channel), gsos_state/
+    gfo_state the gravity chain's; known_acc flat (sum n_k n_p) known-term sums; rls_flat packed
+    RLS states at tab[m, T_RLS_OFF]; comp_hist the bearing-compliance histories; work scratch
+    (:func:`workspace_len`). ibuf/fbuf/lay the packed tables and counters, fields (rows F_*):
+
+    used_ch (n_used,) the channels through the chain. M as CSR (m_ptr, m_col, m_dat) over the
+    chain's stacked slots (col = k(row) n_used + used channel number: each quantity's one slot
+    folded in), Q (a_*) over the channels, N (g_*) over the gravity chain's stacked slots (col =
+    k(row) n_ang + angle). sos/zi/integ/hp: the main chain's design, gsos the gravity chain's (0
+    sections: no gravity correction). ctr (K_N,) counters and settings; since_bad, gap_run
+    (n_mod,); need_bus (n_mod, n_bus) 1 where the module needs the bus; col_idx the channels each
+    module reads (tab[m, T_COL_OFF:T_COL_END]); tab (n_mod, T_N) module table; par_q/par_scale
+    the modules' regressor quantities and scales, kn_q their known terms; inertia, lam (n_mod,).
+    used (n_mod,) receives the ticks each RLS used. Bearing compliance (core._compliant_xy):
+    comp_mod (n_mod,) the module's offset into comp_q/comp_slot/comp_c (-1: none), entries n_p
+    column rows (second derivatives; slot of the column, cx) then the motor's vertical
+    acceleration (cy); comp_hoff (n_mod,) offset of its (2, 2 n_p + 2) history in comp_hist;
+    comp_k = (fs/2, fs^2). Returns 0 (or the first negative RLS code)."""
+    used_ch = _vec(ibuf, lay, F_USED_CH)
+    m_ptr = _vec(ibuf, lay, F_M_PTR)
+    m_col = _vec(ibuf, lay, F_M_COL)
+    a_ptr = _vec(ibuf, lay, F_A_PTR)
+    a_col = _vec(ibuf, lay, F_A_COL)
+    g_ptr = _vec(ibuf, lay, F_G_PTR)
+    g_col = _vec(ibuf, lay, F_G_COL)
+    need_bus = _mat(ibuf, lay, F_NEED_BUS)
+    col_idx = _vec(ibuf, lay, F_COL_IDX)
+    tab = _mat(ibuf, lay, F_TAB)
+    par_q = _vec(ibuf, lay, F_PAR_Q)
+    kn_q = _vec(ibuf, lay, F_KN_Q)
+    comp_mod = _vec(ibuf, lay, F_COMP_MOD)
+    comp_hoff = _vec(ibuf, lay, F_COMP_HOFF)
+    comp_q = _vec(ibuf, lay, F_COMP_Q)
+    comp_slot = _vec(ibuf, lay, F_COMP_SLOT)
+    ctr = _vec(ibuf, lay, F_CTR)
+    since_bad = _vec(ibuf, lay, F_SINCE_BAD)
+    gap_run = _vec(ibuf, lay, F_GAP_RUN)
+    used = _vec(ibuf, lay, F_USED)
+    m_dat = _vec(fbuf, lay, F_M_DAT)
+    a_dat = _vec(fbuf, lay, F_A_DAT)
+    g_dat = _vec(fbuf, lay, F_G_DAT)
+    sos = _mat(fbuf, lay, F_SOS)
+    zi = _mat(fbuf, lay, F_ZI)
+    integ = _vec(fbuf, lay, F_INTEG)
+    hp = _vec(fbuf, lay, F_HP)
+    gsos = _mat(fbuf, lay, F_GSOS)
+    par_scale = _vec(fbuf, lay, F_PAR_SCALE)
+    inertia = _vec(fbuf, lay, F_INERTIA)
+    lam = _vec(fbuf, lay, F_LAM)
+    comp_c = _vec(fbuf, lay, F_COMP_C)
+    comp_k = _vec(fbuf, lay, F_COMP_K)
     n, n_ch = values.shape
     n_bus = valid.shape[1]
     n_u = used_ch.shape[0]
@@ -166,7 +289,7 @@ def core_block(values, valid, reset, hold, used_ch,
     n_mod = tab.shape[0]
     CH = CHUNK_TICKS
     # -- carve the workspace
-    o = 0
+    cw, o = _carve1(work, 0, 2 * n)  # the estimators' scratch
     zs, o = _carve3(work, o, n_sec, 2, n_u)  # chain states, tick-local layout
     fo, o = _carve2(work, o, 6, n_u)
     gzs, o = _carve3(work, o, n_gsec, 2, n_ang)
@@ -344,7 +467,7 @@ def core_block(values, valid, reset, hold, used_ch,
         for t in range(0 if not (block_clean and gap == 0) else n, n):
             ok = True
             for b in range(n_bus):
-                if need_bus[m, b] and not valid[t, b]:
+                if need_bus[m, b] != 0 and not valid[t, b]:
                     ok = False
             if ok and tbad[t] != 0.0:
                 for j in range(c0, c1):
