@@ -12,6 +12,9 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from ._packing import L_COLS, L_OFF, L_ROWS
+from ._packing import mat as _mat
+from ._packing import vec as _vec
 from .frames.codec import CRC_TABLE, FrameCodec, Status
 
 
@@ -92,7 +95,6 @@ BAD_REASONS = ("error_frame", "remote_frame", "unknown_id", "length", "wrong_bus
 # entry kernel takes a handful of plain arrays: numba's dispatcher unboxes every array argument
 # on each call, and a tuple of arrays (one argument) more slowly still.
 
-L_OFF, L_ROWS, L_COLS = range(3)  # columns of the layout table
 I64, F64, U8, BOOL = range(4)  # the buffers by dtype (scratch: the same four, of its own)
 _DTYPES = (np.int64, np.float64, np.uint8, np.bool_)
 
@@ -177,22 +179,6 @@ def _pack(specs, lay: np.ndarray, rows: range) -> tuple[np.ndarray, ...]:
         lay[f, L_OFF], lay[f, L_ROWS], lay[f, L_COLS] = size[kind], r, c
         size[kind] += r * c
     return tuple(np.zeros(size[k], _DTYPES[k]) for k in range(4))
-
-
-@njit(inline="always", cache=True)
-def _vec(buf, lay, f):
-    """Field ``f`` of the layout table: a vector view of its buffer."""
-    o = lay[f, L_OFF]
-    return buf[o:o + lay[f, L_ROWS]]
-
-
-@njit(inline="always", cache=True)
-def _mat(buf, lay, f):
-    """Field ``f`` of the layout table: a matrix view (L_ROWS x L_COLS) of its buffer."""
-    o = lay[f, L_OFF]
-    r = lay[f, L_ROWS]
-    c = lay[f, L_COLS]
-    return buf[o:o + r * c].reshape((r, c))
 
 
 class AssemblerState(NamedTuple):

@@ -47,6 +47,7 @@ LAYERS: list[tuple[str, int]] = [
     ("frames.batch", L0),
     ("*.settings", L0),
     # L1 numeric: numpy and numba; no files, environment or clock
+    ("_packing", L1),  # flat state buffers and their layout table (numba only)
     ("frames.codec", L1),
     ("filter_design", L1),
     ("dsp", L1),

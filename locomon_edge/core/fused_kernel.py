@@ -35,6 +35,9 @@ import math
 import numpy as np
 from numba import njit
 
+from .._packing import L_COLS, L_OFF, L_ROWS
+from .._packing import mat as _mat
+from .._packing import vec as _vec
 from ..dsp import chain_tick, fo_from_local, fo_to_local, states_from_local, states_to_local
 from ..estimation.rls_kernels import rls_update_slice
 
@@ -59,7 +62,6 @@ T_N = 9
 # histories) stays in their own arrays: the checkpoint reads and writes them there. So the kernel
 # takes 15 arrays: numba's dispatcher unboxes every array argument on each call.
 
-L_OFF, L_ROWS, L_COLS = range(3)  # columns of the layout table
 I64, F64 = range(2)  # the buffers by dtype
 DTYPES = (np.int64, np.float64)
 
@@ -91,22 +93,6 @@ def pack(fields: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         o, n = lay[f, L_OFF], lay[f, L_ROWS] * lay[f, L_COLS]
         bufs[FIELD_KIND[f]][o:o + n] = np.asarray(fields[f]).reshape(-1)
     return bufs[I64], bufs[F64], lay
-
-
-@njit(inline="always", cache=True)
-def _vec(buf, lay, f):
-    """Field ``f`` of the layout table: a vector view of its buffer."""
-    o = lay[f, L_OFF]
-    return buf[o:o + lay[f, L_ROWS]]
-
-
-@njit(inline="always", cache=True)
-def _mat(buf, lay, f):
-    """Field ``f`` of the layout table: a matrix view (L_ROWS x L_COLS) of its buffer."""
-    o = lay[f, L_OFF]
-    r = lay[f, L_ROWS]
-    c = lay[f, L_COLS]
-    return buf[o:o + r * c].reshape((r, c))
 
 
 def view(ibuf: np.ndarray, fbuf: np.ndarray, lay: np.ndarray, f: int) -> np.ndarray:
