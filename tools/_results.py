@@ -7,6 +7,7 @@ the tool's, never typed, and the prose around the block is kept as it is.
 
 from __future__ import annotations
 
+import platform
 from pathlib import Path
 
 RESULTS_DIR = Path(__file__).resolve().parent.parent / "docs" / "results"
@@ -28,3 +29,15 @@ def replace_between(page: Path, begin: str, end: str, body: str) -> None:
         raise SystemExit(f"{page}: no {begin} ... {end} markers to write the table between")
     a += len(begin)
     page.write_text(text[:a] + "\n" + body.strip("\n") + "\n" + text[b:], encoding="utf-8")
+
+
+def cpu_model(default: str | None = None) -> str:
+    """This machine's CPU model as /proc/cpuinfo names it ("model name"), for a results page;
+    ``default`` (else the machine type, e.g. x86_64) where it names none."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return default or platform.processor() or platform.machine()

@@ -624,15 +624,9 @@ def build_counter(root: Path, tools: dict) -> tuple[list[str] | None, str | None
 
 
 def machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu or "unknown", "cores": os.cpu_count(), "kernel": platform.release(),
+    from _results import cpu_model  # a sibling module in tools/
+
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "kernel": platform.release(),
             "host": platform.node()}
 
 

@@ -105,10 +105,10 @@ TARGETS = {  # key: (comparison, bound, unit)
     "rls_peak_fraction": (">=", 0.40, ""),
     "rls_update_one_us": ("<=", 2, "us"),
     "core_us_per_sample": (None, None, "us"),
-    "core_x_realtime": (">=", 500, "x"),
+    "core_x_realtime": (">=", 800, "x"),
     "analyze_x_realtime": (">=", 50, "x"),
     "analyze_x_realtime_with_start": (None, None, "x"),
-    "daemon_cpu_pct": ("<=", 5, "%"),
+    "daemon_cpu_pct": ("<=", 3, "%"),
     "latency_p99_ms": ("<=", 15, "ms"),
     "alarm_latency_s": ("<=", 1.5, "s"),
     "dropped_frames": ("<=", 0, ""),
@@ -602,6 +602,70 @@ def start_to_first_estimate(blf: Path, sub: Subscriber, work: Path, cold: bool) 
         _stop(proc)
 
 
+# The steady window runs while this many processes of the benchmark's own keep a core busy each
+# (LOAD_SCRIPT: float work in one thread at nice 0, each ending itself after its time limit), so
+# that the latency is measured under a load that every run has, whatever else the machine does.
+LOAD_PROCS = 1
+LOAD_SCRIPT = """
+import sys, time
+end = time.monotonic() + float(sys.argv[1])
+x = 1.0
+while time.monotonic() < end:
+    for _ in range(100000):
+        x = x * 1.0000001 + 1e-9
+"""
+UNIT_FILE = ROOT / "systemd" / "locomon-edge.service"
+
+
+def unit_nice(unit: Path = UNIT_FILE) -> int:
+    """The daemon's ``Nice=`` in the shipped systemd unit (0 when it sets none): the benchmark runs
+    the daemon at the priority it has on the vehicle."""
+    m = re.search(r"^Nice=(-?[0-9]+)\s*$", unit.read_text(), flags=re.M)
+    return int(m.group(1)) if m else 0
+
+
+class BusyLoad:
+    """``procs`` busy processes (LOAD_SCRIPT) for at most ``limit_s`` each, stopped on exit;
+    their CPU seconds (children's rusage) in :attr:`cpu_s`."""
+
+    def __init__(self, procs: int, limit_s: float):
+        self.procs, self.limit_s = procs, limit_s
+        self.children: list[subprocess.Popen] = []
+        self.cpu_s = 0.0
+
+    def __enter__(self):
+        for _ in range(self.procs):
+            self.children.append(subprocess.Popen([PY, "-c", LOAD_SCRIPT, str(self.limit_s)],
+                                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        self.t0 = time.monotonic()
+        self.cpu0 = sum(proc_cpu_s(c.pid) for c in self.children if c.poll() is None)
+        return self
+
+    def cpu_share(self) -> float:
+        """Cores the load has used since it started (its processes' CPU s / wall s)."""
+        cpu = sum(proc_cpu_s(c.pid) for c in self.children if c.poll() is None)
+        return (cpu - self.cpu0) / max(time.monotonic() - self.t0, 1e-9)
+
+    def __exit__(self, *exc):
+        for c in self.children:
+            if c.poll() is None:
+                c.kill()
+            c.wait(10)
+        return False
+
+
+def _daemon_preexec(nice: int):
+    """The child's priority before exec: ``nice`` as the unit sets it (raising the priority needs
+    CAP_SYS_NICE, as systemd has when it applies ``Nice=``; without it the daemon runs at 0 and
+    ``daemon_nice`` says so)."""
+    def apply():
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+    return apply
+
+
 def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
     sub = Subscriber()
     try:
@@ -612,8 +676,10 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
         state = work / "state-run"
         shutil.rmtree(state, ignore_errors=True)
         t0 = time.monotonic()
+        nice = unit_nice()
         proc = subprocess.Popen(_daemon_cmd(blf, sub, state), env=shipped_env(), stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)
+                                stderr=subprocess.PIPE, preexec_fn=_daemon_preexec(nice))
+        load = BusyLoad(LOAD_PROCS, run_s + 30.0)
         try:
             first = None
             while time.monotonic() < t0 + 300 and proc.poll() is None:
@@ -626,6 +692,10 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
                                    f"{proc.stderr.read().decode()[-1500:] if proc.poll() is not None else ''}")
             out["start_to_first_estimate_s"] = first[0] - t0
             out["start_to_first_estimate_cpu_s"] = proc_cpu_s(proc.pid)
+            out["daemon_nice"] = _proc_nice(proc.pid)
+            out["daemon_nice_unit"] = nice
+            load.__enter__()
+            time.sleep(1.0)  # the load running before the window opens
             c0, w0, th0 = proc_cpu_s(proc.pid), time.monotonic(), proc_thread_cpu_s(proc.pid)
             end = w0 + run_s
             while time.monotonic() < end and proc.poll() is None:
@@ -633,6 +703,8 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
             if proc.poll() is not None:
                 raise RuntimeError(f"daemon exited early ({proc.returncode}): {proc.stderr.read().decode()[-1500:]}")
             c1, w1, th1 = proc_cpu_s(proc.pid), time.monotonic(), proc_thread_cpu_s(proc.pid)
+            out["daemon_load_procs"] = LOAD_PROCS
+            out["daemon_load_cores"] = load.cpu_share()
             out["rss_mib"] = proc_hwm_mib(proc.pid)
             out.update(proc_rss_parts_mib(proc.pid))
             out["daemon_cpu_pct"] = 100.0 * (c1 - c0) / (w1 - w0)
@@ -642,6 +714,7 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
             out["daemon_cpu_pct_other_threads"] = out["daemon_cpu_pct"] - out["daemon_cpu_pct_main_thread"]
             out["daemon_window_s"] = w1 - w0
         finally:
+            load.__exit__(None, None, None)
             rc = _stop(proc)
         out["daemon_exit_code"] = rc
         time.sleep(0.5)  # the final health message
@@ -650,6 +723,12 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
     finally:
         sub.close()
     return out
+
+
+def _proc_nice(pid: int) -> int:
+    """A process's nice value from /proc/<pid>/stat."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    return int(text[text.rindex(")") + 2:].split()[16])
 
 
 def _from_messages(samples, steady_from_mono: float) -> dict:
@@ -910,6 +989,12 @@ def details(fig: dict) -> list[str]:
                       f"{fig['daemon_path_paced_diagnosis_ms_per_s']:.1f}: {fig['daemon_path_paced_total_cpu_pct']:.1f} % "
                       "(the same work after 10 ms off the CPU, caches cold on this shared VM)"
                       if "daemon_path_paced_total_cpu_pct" in fig else "") + ".")
+    if "daemon_load_procs" in fig:
+        nice = fig.get("daemon_nice")
+        why = "" if nice == fig.get("daemon_nice_unit") else f" (the unit's {fig.get('daemon_nice_unit')} was refused)"
+        out.append(f"The daemon's steady window ran beside {fig['daemon_load_procs']} busy process(es) of the "
+                   f"benchmark's own at nice 0 (they used {fig['daemon_load_cores']:.2f} cores), the daemon at nice "
+                   f"{nice}, the systemd unit's `Nice=`{why}.")
     if "daemon_cpu_pct_main_thread" in fig:
         out.append(f"Live daemon CPU by thread: event-loop (main) thread {fig['daemon_cpu_pct_main_thread']:.1f} %, "
                    f"other threads (outbox writer, Zenoh) {fig['daemon_cpu_pct_other_threads']:.1f} % of a core.")

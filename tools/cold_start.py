@@ -31,7 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _results import RESULTS_DIR, replace_between
+from _results import RESULTS_DIR, cpu_model, replace_between
 
 from locomon_edge.zsession import free_port, tcp
 
@@ -45,14 +45,7 @@ BEGIN, END = "<!-- cold-start:begin -->", "<!-- cold-start:end -->"
 
 
 def machine() -> dict:
-    info = {"python": platform.python_version(), "cores": os.cpu_count(), "cpu": platform.machine()}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                info["cpu"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    info = {"python": platform.python_version(), "cores": os.cpu_count(), "cpu": cpu_model()}
     from importlib.metadata import version
 
     info["numba"] = version("numba")

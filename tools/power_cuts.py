@@ -90,14 +90,9 @@ def final_estimates(config_path: Path, state_dir: Path) -> tuple[dict[str, tuple
 
 def machine() -> str:
     """CPU model, cores and load average of this machine (for the results page)."""
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from _results import cpu_model  # a sibling module in tools/
+
+    model = cpu_model()
     try:
         load = "load %.1f" % os.getloadavg()[0]
     except OSError:

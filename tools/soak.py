@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -52,16 +51,6 @@ def make_recording(out: Path, seconds: float = 20.0) -> Path:
                         {"duration_s": seconds, "layout": "recommended"})
     write_outputs(simulate(scn, progress=False), out, progress=False)
     return out / "recording.blf"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
 
 
 def git_commit() -> str | None:
@@ -231,6 +220,8 @@ def soak(minutes: float, recording: Path | None = None, log=print, block_ticks: 
     first, last = lat_ms[:per_win], lat_ms[-per_win:]
     base = next((r for t, r in rss if t >= win_s), rss[0][1])
     h = chain.assembler.health()
+
+    from _results import cpu_model  # a sibling module in tools/
 
     def stats(a):
         return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
