@@ -874,6 +874,11 @@ def bench_costs(blf: Path, work: Path, repeats: int = 1) -> dict:
     out["pi4_ipc_range"], out["pi4_clock_hz"] = list(PI4_IPC), PI4_CLOCK_HZ
     out["cost_load_avg_end"] = _load_avg()
     out["cost_wall_s"] = time.monotonic() - t_all
+    # where the instructions are (the first run of each: the parts move by less than the spread)
+    out["core_instructions_per_tick_by_part"] = {k: v / core_runs[0]["ticks"] for k, v in
+                                                 (core_runs[0].get("split") or {}).items()}
+    out["daemon_instructions_per_s_by_part"] = {k: v / daemon_runs[0]["seconds_of_data"] for k, v in
+                                                (daemon_runs[0].get("split") or {}).items()}
     return out
 
 
@@ -1057,7 +1062,20 @@ def cost_line(fig: dict) -> str:
             f"Raspberry Pi 4: {fig['daemon_instructions_per_s']:,.0f} / (IPC x {PI4_CLOCK_HZ / 1e9:.1f} GHz) = "
             f"{lo:.3f}-{hi:.3f} of a Cortex-A72 core for IPC {PI4_IPC[1]}-{PI4_IPC[0]} ({lo / 1.2:.3f}-{hi / 1.2:.3f} at "
             f"1.8 GHz). The callgrind stage took {fig.get('cost_wall_s', float('nan')):.0f} s of wall time "
-            f"(of which priming the kernels {fig.get('cost_prime_wall_s', float('nan')):.0f} s).")
+            f"(of which priming the kernels {fig.get('cost_prime_wall_s', float('nan')):.0f} s).{_split_text(fig)}")
+
+
+def _split_text(fig: dict) -> str:
+    """Where the counted instructions are, by the object file they ran in (self cost)."""
+    parts = []
+    for key, what, unit in (("core_instructions_per_tick_by_part", "the frame path", "a tick"),
+                            ("daemon_instructions_per_s_by_part", "the whole daemon", "a second of data")):
+        split = {k: v for k, v in (fig.get(key) or {}).items() if v > 0}
+        total = sum(split.values())
+        if total > 0:
+            parts.append(f"{what}, instructions {unit}: " + ", ".join(
+                f"{k} {v:,.0f} ({100 * v / total:.0f} %)" for k, v in sorted(split.items(), key=lambda kv: -kv[1])))
+    return (" Where they are (self cost by object file): " + "; ".join(parts) + ".") if parts else ""
 
 
 def wall_beside_cpu(fig: dict) -> str:

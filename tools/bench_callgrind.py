@@ -209,6 +209,62 @@ def parse_totals(text: str) -> dict[str, int]:
     return {n: int(v) for n, v in zip(names, values)}
 
 
+# where a run's instructions are, by the object file they execute in (self cost): the first
+# pattern that matches the object's path names its part; numba's compiled kernels have no object
+# file (callgrind's "???")
+OBJECT_PARTS = (("numba kernels (compiled code)", r"^\?\?\?$"), ("CPython interpreter", r"libpython"),
+                ("numpy", r"numpy"), ("numba dispatch and runtime", r"numba"), ("zenoh", r"zenoh"),
+                ("C library", r"/libc\.so|/libm\.so|ld-linux"), ("kernel, other", r""))
+
+
+def self_cost_by_part(text: str) -> dict[str, int]:
+    """Instructions (Ir, self cost) of a callgrind output file by :data:`OBJECT_PARTS`.
+
+    Cost lines follow their ``fn=`` line; the line after a ``calls=`` line is the call's inclusive
+    cost, charged to the callee's own lines elsewhere, so it is skipped. An object's name is given
+    once, where its id first appears (``ob=(5) path`` or ``cob=(5) path``), then ``ob=(5)``. Positions may be
+    compressed (``+1``, ``-2``, ``*``); the Ir count is the second field."""
+    names: dict[str, str] = {}
+    obj, skip_next = "???", False
+    out = {name: 0 for name, _ in OBJECT_PARTS}
+    part_of: dict[str, str] = {}
+    for line in text.splitlines():
+        if not line:
+            continue
+        c = line[0]
+        if c == "o" and line.startswith("ob="):
+            m = re.match(r"ob=\((\d+)\)\s*(.*)$", line)
+            if m:
+                if m.group(2):
+                    names[m.group(1)] = m.group(2).strip()
+                obj = names.get(m.group(1), "???")
+            else:
+                obj = line[3:].strip()
+            continue
+        if c == "c" and line.startswith("calls="):
+            skip_next = True
+            continue
+        if c == "c" and line.startswith("cob="):  # a name is defined where it first appears
+            m = re.match(r"cob=\((\d+)\)\s*(.+)$", line)
+            if m:
+                names[m.group(1)] = m.group(2).strip()
+            continue
+        if c.isdigit() or c in "+-*":
+            if skip_next:
+                skip_next = False
+                continue
+            f = line.split()
+            if len(f) >= 2 and f[1].isdigit():
+                part = part_of.get(obj)
+                if part is None:
+                    part = next(n for n, pat in OBJECT_PARTS if re.search(pat, obj))
+                    part_of[obj] = part
+                out[part] += int(f[1])
+            continue
+        skip_next = False
+    return out
+
+
 def per_unit(instructions: int, si_on: int, si_off: int, rate_hz: float) -> dict:
     """Instructions per second of data and per tick over the window of samples si_on..si_off
     (``si_off - si_on`` ticks at ``rate_hz``)."""
@@ -298,6 +354,20 @@ def read_window(out_dir: Path, marker: Path) -> tuple[int, int, int, float | Non
     return max(totals), int(m["si_on"]), int(m["si_off"]), m.get("window_wall_s")
 
 
+def window_split(out_dir: Path) -> dict[str, int]:
+    """:func:`self_cost_by_part` of the window's dump (the file with the largest total)."""
+    best, split = -1, {}
+    for f in sorted(out_dir.glob("callgrind.out.*")):
+        text = f.read_text(errors="replace")
+        try:
+            total = parse_totals(text).get("Ir", 0)
+        except ValueError:
+            continue
+        if total > best:
+            best, split = total, self_cost_by_part(text)
+    return split
+
+
 def run_core(py: str, env: dict, config: Path, blf: Path, first: int, last: int, work: Path,
              rate_hz: float, timeout_s: float) -> dict:
     out_dir = work / f"cg-core-{time.monotonic_ns()}"
@@ -313,6 +383,7 @@ def run_core(py: str, env: dict, config: Path, blf: Path, first: int, last: int,
     ir, si_on, si_off, window_wall = read_window(out_dir, marker)
     out = per_unit(ir, si_on, si_off, rate_hz)
     out["wall_s"], out["window_wall_s"] = wall, window_wall
+    out["split"] = window_split(out_dir)
     return out
 
 
@@ -347,6 +418,7 @@ def run_daemon(py: str, env: dict, daemon_argv: list[str], first: int, last: int
     ir, si_on, si_off, window_wall = read_window(out_dir, marker)
     out = per_unit(ir, si_on, si_off, rate_hz)
     out["wall_s"], out["window_wall_s"] = wall, window_wall
+    out["split"] = window_split(out_dir)
     return out
 
 

@@ -196,6 +196,43 @@ def test_callgrind_totals_are_read_from_the_dump():
             bench_callgrind.parse_totals(bad)
 
 
+_SPLIT_DUMP = """# callgrind format
+positions: line
+events: Ir
+
+ob=(1) /usr/lib/libpython3.11.so.1.0
+fl=(1) ceval.c
+fn=(1) _PyEval_EvalFrameDefault
+10 700
++2 300
+cob=(2) ???
+cfi=(2) ???
+cfn=(2) 0x0000000021a4b000
+calls=3 0
+* 5000
+-1 100
+ob=(2)
+fl=(2)
+fn=(2)
+0 5000
+ob=(3) /site-packages/numpy/_core/_multiarray_umath.so
+fl=(3) ctors.c
+fn=(3) PyArray_NewFromDescr_int
+5 40
+totals: 6140
+"""
+
+
+def test_callgrind_split_by_object_counts_each_instruction_once():
+    split = bench_callgrind.self_cost_by_part(_SPLIT_DUMP)
+    # the call's inclusive 5000 is charged once, to the kernel's own lines (an object named where
+    # its id first appears, in a cob= line); the interpreter keeps its own 700 + 300 + 100
+    assert split["numba kernels (compiled code)"] == 5000
+    assert split["CPython interpreter"] == 1100
+    assert split["numpy"] == 40
+    assert sum(split.values()) == bench_callgrind.parse_totals(_SPLIT_DUMP)["Ir"]
+
+
 def test_read_window_takes_the_window_dump_and_refuses_a_native_run(tmp_path):
     (tmp_path / "callgrind.out.4242").write_text("events: Ir\nsummary: 18446744073465608073\ntotals: 12080\n")
     (tmp_path / "callgrind.out.4242.1").write_text(_CALLGRIND_DUMP)
@@ -332,6 +369,10 @@ def test_callgrind_counts_the_frame_path_window_only(tmp_path):
     # would be millions; the frame path costs tens of thousands
     assert 1e4 < r["instructions_per_tick"] < 1e6, r
     assert target["NUMBA_CPU_NAME"]
+    # the split by object file accounts for every counted instruction, most of them in the kernels
+    # and the interpreter
+    assert sum(r["split"].values()) == pytest.approx(r["instructions"], rel=1e-4)
+    assert r["split"]["numba kernels (compiled code)"] > 0.2 * r["instructions"]
 
 
 def test_cost_config_stretches_only_the_heartbeat(tmp_path, monkeypatch):
