@@ -8,17 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from locomon_edge.config import DEFAULT_CONFIG, load_config
-
-
-def simulate_to(out: Path, scenario: str, seconds: float) -> Path:
-    from simulator.run import simulate, write_outputs
-    from simulator.scenario import load_scenario
-
-    scn = load_scenario(DEFAULT_CONFIG.parent / "scenarios" / f"{scenario}.yaml",
-                        {"duration_s": seconds, "layout": "recommended"})
-    write_outputs(simulate(scn, progress=False), out, progress=False)
-    return out
+from locomon_edge.config import load_config
+from tests.support.recordings import simulate_to  # noqa: F401 (test_power_cuts imports it from here)
 
 
 @pytest.fixture(scope="session")

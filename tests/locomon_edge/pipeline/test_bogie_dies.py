@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from locomon_edge.config import DEFAULT_CONFIG, load_config
+from locomon_edge.config import load_config
 from locomon_edge.frames import bus_number, read_frames
 from locomon_edge.pipeline import build, expected_bogie
 
@@ -17,15 +17,8 @@ DEAD_S = (4.0, 7.0)  # bogie B's frames missing over this stretch of the recordi
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    from simulator.run import simulate, write_outputs
-    from simulator.scenario import load_scenario
-
-    out = tmp_path_factory.mktemp("bogie-dies")
-    scn = load_scenario(DEFAULT_CONFIG.parent / "scenarios" / "fault-free.yaml",
-                        {"duration_s": 12, "layout": "recommended"})
-    write_outputs(simulate(scn, progress=False), out, progress=False)
-    return read_frames(out / "recording.blf")
+def recording(simulated):
+    return read_frames(simulated("fault-free", 12) / "recording.blf")
 
 
 def replay(cfg, frames, chunk=200):

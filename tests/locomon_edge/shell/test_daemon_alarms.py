@@ -9,7 +9,7 @@ import subprocess
 import pytest
 
 from locomon_edge.analyze import analyze
-from locomon_edge.config import DEFAULT_CONFIG, load_config
+from locomon_edge.config import load_config
 
 from .conftest import daemon_cmd, daemon_env, free_port
 
@@ -17,15 +17,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def fault_log(tmp_path_factory):
-    from simulator.run import simulate, write_outputs
-    from simulator.scenario import load_scenario
-
-    out = tmp_path_factory.mktemp("pf20")
-    scn = load_scenario(DEFAULT_CONFIG.parent / "scenarios" / "paper-fault-case.yaml",
-                        {"duration_s": 20, "layout": "recommended"})
-    write_outputs(simulate(scn, progress=False), out, progress=False)
-    return out / "recording.blf"
+def fault_log(simulated):
+    return simulated("paper-fault-case", 20) / "recording.blf"
 
 
 def _key(event: dict) -> tuple:

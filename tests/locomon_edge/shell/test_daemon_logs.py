@@ -15,7 +15,6 @@ import time
 
 import pytest
 
-from locomon_edge.config import DEFAULT_CONFIG
 
 from .conftest import daemon_cmd, daemon_env, free_port, start_daemon, synthetic_recording
 
@@ -23,15 +22,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def fault_log(tmp_path_factory):
-    from simulator.run import simulate, write_outputs
-    from simulator.scenario import load_scenario
-
-    out = tmp_path_factory.mktemp("pf20")
-    scn = load_scenario(DEFAULT_CONFIG.parent / "scenarios" / "paper-fault-case.yaml",
-                        {"duration_s": 20, "layout": "recommended"})
-    write_outputs(simulate(scn, progress=False), out, progress=False)
-    return out / "recording.blf"
+def fault_log(simulated):
+    return simulated("paper-fault-case", 20) / "recording.blf"
 
 
 def _raised(outbox) -> list[dict]:
