@@ -332,12 +332,15 @@ def _members(core, e) -> list[str]:
     return [n for n, wi in zip(names, w) if wi != 0]
 
 
-def build_report(core, cfg, t_hist, hist, n_ticks, input_path, truth=None, extra=None) -> dict:
+def build_report(core, cfg, t_hist, hist, n_ticks, input_path, truth=None, extra=None, estimates=None) -> dict:
+    """The JSON report. ``estimates``: the records to report (default ``core.estimates()``;
+    ``analyze`` passes the processing's, where a module a dead or absent channel takes away is
+    null with the reason)."""
     import numpy as np
 
     from . import __version__
 
-    ests = core.estimates()
+    ests = core.estimates() if estimates is None else estimates
     weights = core.combination_weights()
     true = truth_values(truth, cfg, [(e.bogie, e.module, e.name) for e in ests], weights) if truth else {}
     bogies: dict = {}
@@ -395,6 +398,8 @@ def build_report(core, cfg, t_hist, hist, n_ticks, input_path, truth=None, extra
         "input": str(input_path),
         "source": core.source,
         "layout": cfg.vehicle.layout,
+        "bogies_monitored": {b.name: b.layout for b in cfg.vehicle.bogies},  # instrumented bogie -> its layout
+        "bogies_not_instrumented": list(cfg.vehicle.uninstrumented),
         "samples": int(n_ticks),
         "duration_s": n_ticks / core.fs_hz,
         "signal_chain": dict(sc.__dict__, band_hz=list(sc.band_hz)),
@@ -520,7 +525,7 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
     extra["complete"] = damage is None
     if damage is not None:
         extra["recording_damage"] = damage_summary(damage, frames, n, core.fs_hz)
-    report = build_report(core, cfg, t_hist, hist, n, input_path, truth, extra)
+    report = build_report(core, cfg, t_hist, hist, n, input_path, truth, extra, estimates=processing.estimates())
     return report, t_hist, hist
 
 

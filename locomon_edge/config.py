@@ -73,7 +73,7 @@ class Config:
     commissioning: Commissioning | None = field(default=None, hash=False)  # applied to vehicle.channels_all
 
 
-def _parse_can(sec: Section, base: Path) -> CanSettings:
+def _parse_can(sec: Section, base: Path, vehicle: Vehicle) -> CanSettings:
     raw = sec.raw("dbc_file", None)
     dbc = None
     if raw is not None:
@@ -83,7 +83,10 @@ def _parse_can(sec: Section, base: Path) -> CanSettings:
             dbc = base / raw  # may be absent: only `run` needs it (files_for_run)
     rate = sec.float("sample_rate_hz", positive=True)
     msec = sec.section("messages")
-    messages = {b: msec.str(b) for b in ("A", "B")}
+    # one message per instrumented bogie; a not-instrumented bogie's entry may stay (unused)
+    messages = {b.name: msec.str(b.name) for b in vehicle.bogies}
+    for b in vehicle.uninstrumented:
+        msec.raw(b, None)
     msec.reject_unknown()
     sec.reject_unknown()
     return CanSettings(dbc, rate, messages)
@@ -153,7 +156,7 @@ def parse_config(data: Any, path: Path) -> Config:
     # hides the one real problem).
     derived = problems if not problems else Problems(str(path))
     base = path.parent
-    can = _parse_can(top.section("can"), base)
+    can = _parse_can(top.section("can"), base, vehicle)
     reference = _parse_reference(top.section("reference", {}), base)
     commissioning, comm_data = (None, None)
     if vehicle_ok:  # the record refers to the vehicle's channels
@@ -167,11 +170,14 @@ def parse_config(data: Any, path: Path) -> Config:
         if not isinstance(sections[name], dict):
             top.error(name, f"must be a mapping (got {sections[name]!r})")
             sections[name] = {}
+    if not vehicle.bogies:  # no instrumented bogie (reported): nothing the derived sections could refer to
+        sections["diagnosis"] = sections["modules"] = {}
     diagnosis = parse_diagnosis(Section(sections["diagnosis"], "diagnosis", derived), vehicle, derived)
     signal_chain = parse_signal_chain(Section(sections["signal_chain"], "signal_chain", problems), can.sample_rate_hz)
     estimator = parse_estimator(Section(sections["estimator"], "estimator", problems))
     plausibility = parse_plausibility(Section(sections["plausibility"], "plausibility", problems))
-    modules = _parse_modules_guarded(Section(sections["modules"], "modules", derived), vehicle, derived)
+    modules = (_parse_modules_guarded(Section(sections["modules"], "modules", derived), vehicle, derived)
+               if vehicle.bogies else None)
     shell = parse_daemon_settings(sections["daemon"], sections["zenoh"], sections["outbox"], base, problems)
     top.reject_unknown()
     problems.raise_if_any()

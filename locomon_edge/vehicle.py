@@ -10,6 +10,7 @@ estimator's equations, only this description).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -96,11 +97,15 @@ class Channel:
 
 @dataclass(frozen=True)
 class Bogie:
+    """An instrumented bogie: its pivot, its CAN bus, its axles and the sensor layout fitted to it
+    (``layout``: a name under ``sensors.layouts``; its own ``layout:`` key, else ``sensors.layout``)."""
+
     name: str
     pivot_x_m: float
     bus: str
     axles: tuple[int, int, int]
     axle_x_m: tuple[float, float, float]  # vehicle coordinates
+    layout: str = ""
 
 
 @dataclass(frozen=True)
@@ -114,7 +119,15 @@ class Vehicle:
     bodies: dict[str, Body] = field(hash=False)
     elements: tuple[Element, ...] = ()
     channels_all: tuple[Channel, ...] = ()  # every slot of every bogie frame, in frame order
-    layout: str = "recommended"
+    layout: str = "recommended"  # the layout of every bogie, or "A=paper,B=recommended" when they differ
+    # bogies declared ``instrumented: false``: no bodies, elements, channels, frames, bus or estimates
+    # here (``bogies`` holds only the instrumented ones)
+    uninstrumented: tuple[str, ...] = ()
+
+    @property
+    def bogie_layouts(self) -> dict[str, str]:
+        """{instrumented bogie: the name of its sensor layout}."""
+        return {b.name: b.layout for b in self.bogies}
 
     @property
     def total_mass_kg(self) -> float:
@@ -305,17 +318,38 @@ def parse_vehicle(vsec: Section, ssec: Section) -> Vehicle:
     if not (axle_x_local[0] > axle_x_local[1] > axle_x_local[2]):
         tsec.error("axle_x_m", f"slots must run from end 1 to end 2 (decreasing x) (got {list(axle_x_local)})")
 
-    # --- bogies
+    # --- bogies: each one instrumented (pivot, bus, optional own layout) or ``instrumented: false``
     bogies: list[Bogie] = []
+    uninstrumented: list[str] = []
+    own_layouts: dict[str, str] = {}
     bosec = vsec.section("bogies")
     for i, name in enumerate(BOGIE_NAMES):
         s = bosec.section(name)
+        if not s.bool("instrumented", True):
+            # a bogie without sensors: its pivot may stay for the record; it has no bus, no layout
+            s.float("pivot_x_m", 0.0)
+            for key in ("bus", "layout"):
+                if s.has(key):
+                    s.raw(key)
+                    s.error(key, f"bogie {name} is not instrumented (instrumented: false): it has no {key}; "
+                                 f"remove the key or set instrumented: true")
+            s.reject_unknown()
+            uninstrumented.append(name)
+            continue
         pivot = s.float("pivot_x_m")
         bus = s.str("bus")
+        own = s.raw("layout", None)
+        if own is not None:
+            if not isinstance(own, str) or not own:
+                s.error("layout", f"must be the name of a layout under sensors.layouts (got {own!r})")
+            else:
+                own_layouts[name] = own
         s.reject_unknown()
         axles = (3 * i + 1, 3 * i + 2, 3 * i + 3)
         bogies.append(Bogie(name, pivot, bus, axles, tuple(pivot + x for x in axle_x_local)))
     bosec.reject_unknown()
+    if not bogies and not p:
+        bosec.error("A", "no bogie is instrumented: at least one needs instrumented: true (the default)")
     if len(bogies) == 2 and not bogies[0].pivot_x_m > bogies[1].pivot_x_m:
         bosec.error("A.pivot_x_m", "bogie A must be on the end-1 side (pivot_x_m greater than B's)")
     if len({b.bus for b in bogies}) != len(bogies):
@@ -414,17 +448,31 @@ def parse_vehicle(vsec: Section, ssec: Section) -> Vehicle:
                         blow_off_damping_ratio=blow_ratio,
                     )
                 )
+        if not bogies:  # no instrumented bogie (reported once above): no element to build
+            for key in (*point_keys, "stiffness_n_per_m", "damping_n_s_per_m"):
+                k.raw(key, None)
         k.reject_unknown()
     tsec.reject_unknown()
     vsec.reject_unknown()
 
-    # --- sensors
-    layout = ssec.str("layout", choices=None)
+    # --- sensors: each instrumented bogie fits its own layout (its ``layout:``, else sensors.layout)
+    if bogies and len(own_layouts) == len(bogies) and not ssec.has("layout"):
+        default_layout = ""  # every bogie names its own
+    else:
+        default_layout = ssec.str("layout")
     lsec = ssec.section("layouts")
     layouts = {name: lsec.strs(name) for name, _ in lsec.items()}
-    if layout and layout not in layouts:
-        ssec.error("layout", f"must be one of {sorted(layouts)} (got {layout!r})")
-    fitted = set(layouts.get(layout, ()))
+    if default_layout and default_layout not in layouts:
+        ssec.error("layout", f"must be one of {sorted(layouts)} (got {default_layout!r})")
+    for name, own in own_layouts.items():
+        if own not in layouts:
+            bosec.error(f"{name}.layout", f"must be one of {sorted(layouts)} (the names under sensors.layouts) "
+                                          f"(got {own!r})")
+    bogies = [dataclasses.replace(bg, layout=own_layouts.get(bg.name, default_layout or "")) for bg in bogies]
+    fitted_of = {bg.name: set(layouts.get(bg.layout, ())) for bg in bogies}
+    names_used = sorted({bg.layout for bg in bogies})
+    layout = (names_used[0] if len(names_used) == 1
+              else ",".join(f"{bg.name}={bg.layout}" for bg in bogies)) if names_used else (default_layout or "")
     dsec = ssec.section("definitions")
     defined = [name for name, _ in dsec.items()]
     for lname, names in layouts.items():
@@ -478,7 +526,7 @@ def parse_vehicle(vsec: Section, ssec: Section) -> Vehicle:
                         direction=AXES[ax],
                         range_m_s2=range_g * G,
                         slot=slot_index,
-                        fitted=sname in fitted,
+                        fitted=sname in fitted_of[bg.name],
                     )
                 )
                 slot_index += 1
@@ -494,6 +542,7 @@ def parse_vehicle(vsec: Section, ssec: Section) -> Vehicle:
         elements=tuple(elements),
         channels_all=tuple(channels),
         layout=layout,
+        uninstrumented=tuple(uninstrumented),
     )
 
 

@@ -25,6 +25,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..diagnosis import Diagnoser, SensorMonitor
+from .availability import Availability
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +69,12 @@ class Processing:
         self.diagnoser = None
         self.sensors = None
         self.report = None
+        # the modules each channel feeds (a sensor fault names exactly those) and those the layout
+        # cannot serve: their estimates are null with the reason (availability.py)
+        self.availability = Availability(core)
         if diagnose:
-            self.diagnoser = Diagnoser(config)
+            fed = {c.name: self.availability.channel_modules.get(c.name, ()) for c in config.vehicle.channels}
+            self.diagnoser = Diagnoser(config, channel_modules=fed if self.availability.channel_modules else None)
             self.sensors = SensorMonitor(config.diagnosis.sensors, config.vehicle, config.can.sample_rate_hz,
                                          channel_modules=self.diagnoser.channel_modules)
         if diagnosis_interval_ticks is None:  # one second of samples
@@ -203,7 +208,7 @@ class Processing:
         c = self._cached
         if c is not None and c[0] == self._version and c[1] == self.sample_index:
             return c[2]
-        ests = self.core.estimates()
+        ests = self.availability.apply(self.core.estimates(), self.report.faults if self.report is not None else None)
         self._cached = (self._version, self.sample_index, ests)
         return ests
 
