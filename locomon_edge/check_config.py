@@ -26,11 +26,15 @@ def main(args: argparse.Namespace) -> int:
     codec, from_dbc = codec_for(cfg.can.dbc_path, cfg.vehicle, cfg.can.messages)  # a broken DBC is an error
     v = cfg.vehicle
     print(f"{cfg.path}: OK (config hash {cfg.config_hash})")
-    print(f"  vehicle {v.id}: {v.total_mass_kg / 1000:.1f} t, {len(v.elements)} elements, layout {v.layout!r}")
+    mass = f"{v.total_mass_kg / 1000:.1f} t" if not v.uninstrumented else f"{v.total_mass_kg / 1000:.1f} t modelled"
+    print(f"  vehicle {v.id}: {mass}, {len(v.elements)} elements, layout {v.layout!r}")
     for bg in v.bogies:
         lay = codec.layouts[bg.name]
         fitted = sum(c.fitted for c in v.frame_channels(bg.name))
-        print(f"  bogie {bg.name} on {bg.bus}: {lay.name} id {lay.frame_id:#x}, {fitted}/{lay.n_channels} channels fitted")
+        print(f"  bogie {bg.name} on {bg.bus}: {lay.name} id {lay.frame_id:#x}, layout {bg.layout!r}, "
+              f"{fitted}/{lay.n_channels} channels fitted")
+    for name in v.uninstrumented:
+        print(f"  bogie {name}: not instrumented (no bus, no frames, no estimates)")
     print("  files only `run` needs (`analyze` works without them):")
     for key, path, why in files_for_run(cfg):
         state = "not given" if path is None else ("present" if path.is_file() else "NOT FOUND")

@@ -195,6 +195,14 @@ def estimate_dict(e) -> dict:
     }
 
 
+def monitored_bogies(vehicle) -> dict:
+    """Health: ``monitored`` {instrumented bogie: its sensor layout} and ``not_instrumented`` [the
+    bogies the config declares ``instrumented: false``: no frames expected, no sensor alarms, no
+    estimates]."""
+    return {"monitored": {b.name: b.layout for b in vehicle.bogies},
+            "not_instrumented": list(getattr(vehicle, "uninstrumented", ()))}
+
+
 def implausible_frames(core) -> dict:
     """Health: the well-formed frames (valid framing, length, CRC, counter) that the core's
     plausibility check blanked (:mod:`locomon_edge.plausibility`), next to the assembler's

@@ -94,6 +94,10 @@ def build(state: CabState, now: float | None = None, now_utc: float | None = Non
                   f"{h.get('frame_rate_hz', '?')} frames/s, cpu {h.get('cpu_pct', '?')} %, "
                   f"outbox queue {ob.get('queue_depth', '?')}, clock {'sync' if h.get('clock_synchronised') else 'NOT SYNC'}"
                   f", health {fmt_age(None if state.last_health is None else now - state.last_health)} ago")
+        bg = h.get("bogies") or {}
+        if bg.get("not_instrumented"):  # a vehicle monitored on some bogies only: say which
+            ht.append(f"  bogies monitored: {', '.join(bg.get('monitored') or ()) or 'none'} "
+                      f"({', '.join(bg['not_instrumented'])} not instrumented)")
         if bad_sensors:
             ht.append(f"  sensor faults: {', '.join(bad_sensors[:4])}" + (" ..." if len(bad_sensors) > 4 else ""),
                       style="magenta")

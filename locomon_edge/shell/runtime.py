@@ -40,7 +40,7 @@ from ..pipeline import build
 from ..pipeline.driver import FramePipeline
 from ..pipeline.processing import Processing
 from ..pipeline.raw_ring import RawRing
-from ..protocol import estimate_dict, implausible_frames, sensor_residual
+from ..protocol import estimate_dict, implausible_frames, monitored_bogies, sensor_residual
 from . import epoch as epochs
 from .checkpoint import read_checkpoint, restore_decision, write_checkpoint
 from .handlers import QueryExecutor, ZenohHandlers
@@ -533,6 +533,7 @@ class Daemon:
             "implausible_frames": implausible_frames(self.processing.core),
             "buses": [],
             "sample_index": self.processing.sample_index,
+            "bogies": monitored_bogies(self.vehicle),
             "processing_errors": self.processing_errors,
             "sensors": self.processing.sensor_states(),
             "sensor_residual": sensor_residual(self.processing.sensors),
