@@ -202,3 +202,18 @@ def test_module_whose_output_the_layout_does_not_see_is_unavailable_not_fitted()
             assert d["estimate"] is None and d["std"] is None and d["reason"] == av.not_fitted["B.motor_link_3"]
         else:
             assert d["reason"] == "no data"  # nothing stepped yet: the ordinary reason
+
+
+def test_simulator_refuses_a_config_without_the_whole_vehicle(tmp_path):
+    """The simulator models every body from the config: with bogie B not instrumented it would put
+    the carbody on one bogie, so it refuses, naming how to make a one-bogie recording instead."""
+    import dataclasses
+
+    from simulator.run import simulate
+    from simulator.scenario import load_scenario
+
+    scn = load_scenario(DEFAULT_CONFIG.parent / "scenarios" / "fault-free.yaml", {"duration_s": 1})
+    scn = dataclasses.replace(scn, config_path=one_bogie_config_file(tmp_path))
+    with pytest.raises(ConfigError) as e:
+        simulate(scn, progress=False)
+    assert "bogie B is not instrumented" in e.value.problems[0] and "drop the frames" in e.value.problems[0]

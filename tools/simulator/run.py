@@ -73,6 +73,13 @@ def simulate(scn: Scenario, progress: bool = True, save_truth: bool = True, trut
     overrides = {"sensors.layout": scn.layout} if scn.layout else None
     cfg = load_config(scn.config_path, overrides=overrides)
     vehicle = cfg.vehicle
+    if vehicle.uninstrumented:  # the model would have a carbody on one bogie: refuse, naming the way
+        from locomon_edge.errors import ConfigError
+
+        raise ConfigError([f"vehicle.bogies: bogie {', '.join(vehicle.uninstrumented)} is not instrumented, and the "
+                           f"simulator models the whole vehicle from the config: simulate with the config declaring "
+                           f"every bogie (pivot_x_m, bus), then drop the frames of the bogies without sensors"],
+                          str(cfg.path))
     for f in scn.faults:
         try:
             vehicle.element(f.element)
