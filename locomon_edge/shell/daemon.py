@@ -73,6 +73,8 @@ def main(args) -> int:
     buses = {}
     for item in args.bus:
         bogie, _, iface = item.partition("=")
+        if bogie in cfg.vehicle.uninstrumented:
+            raise InputError(f"--bus {item}: bogie {bogie} is not instrumented in {cfg.path} (no frames, no bus)")
         if bogie not in [b.name for b in cfg.vehicle.bogies] or not iface:
             raise InputError(f"--bus must be BOGIE=IFACE with a bogie of the vehicle (got {item!r})")
         buses[bogie] = iface
