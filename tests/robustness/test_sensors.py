@@ -159,9 +159,12 @@ def test_a_20_percent_gain_error_raises_a_sensor_alarm_naming_the_channel(rec_co
     assert worst[1] == GAIN_CHANNEL and worst[0] > 2 * limit
     h = proc.sensors.residual.health()["carbody"]
     assert h["confirmed"] == GAIN_CHANNEL and 0.17 < h["gain_error"] < 0.25, h
-    # the estimates fed by the channel are frozen before it biases them
-    assert a["frozen_estimates"] and all(k.startswith("A.vertical.") for k in a["frozen_estimates"]), a
-    assert all(e.frozen for e in proc.estimates() if e.bogie == "A" and e.module == "vertical")
+    # the estimates fed by the channel (through the kinematics: the carbody is solved from both
+    # bogies' carbody channels) are frozen before it biases them, and the alarm names exactly those
+    col = [c.name for c in rec_config.vehicle.channels_all].index(GAIN_CHANNEL)
+    readers = {m.key for m in proc.core.modules if col in proc.core.channel_columns(m.key).tolist()}
+    assert "A.vertical" in readers and {".".join(k.split(".")[:2]) for k in a["frozen_estimates"]} == readers, a
+    assert all(e.frozen for e in proc.estimates() if f"{e.bogie}.{e.module}" in readers)
 
 
 @pytest.mark.slow
