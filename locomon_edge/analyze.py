@@ -522,6 +522,16 @@ def analyze(input_path: Path, cfg, truth: dict | None = None, block_ticks: int =
         print(f"analyze: warning: fitted channels without any value in {input_path}: {extra['missing_channels'][:6]}"
               f"{' ...' if len(extra['missing_channels']) > 6 else ''} (the estimates that need them have no value)",
               file=sys.stderr)
+    # a bogie that carried nothing at all: most likely one without sensors declared as instrumented
+    # (its carbody channels then take away the other bogie's modules that read them): say the fix
+    chans = cfg.vehicle.channels_all
+    silent = [b.name for b in cfg.vehicle.bogies
+              if not any(ok for c, ok in zip(chans, seen) if c.bogie == b.name and c.fitted)]
+    extra["bogies_without_data"] = silent
+    if silent and len(silent) < len(cfg.vehicle.bogies):
+        print(f"analyze: warning: bogie {', '.join(silent)} carried no value in {input_path}; if it has no sensors, "
+              f"declare it in the config as vehicle.bogies.{silent[0]}: {{instrumented: false}} (docs/configuration.md)",
+              file=sys.stderr)
     extra["complete"] = damage is None
     if damage is not None:
         extra["recording_damage"] = damage_summary(damage, frames, n, core.fs_hz)

@@ -217,3 +217,18 @@ def test_simulator_refuses_a_config_without_the_whole_vehicle(tmp_path):
     with pytest.raises(ConfigError) as e:
         simulate(scn, progress=False)
     assert "bogie B is not instrumented" in e.value.problems[0] and "drop the frames" in e.value.problems[0]
+
+
+def test_two_bogie_config_on_a_one_bogie_recording_names_the_fix(recording, capsys):
+    """Bogie A's frames alone under the two-bogie config (the old empty-channel workaround): bogie
+    A's modules that read bogie B's carbody channels have no value, each saying which channel, and
+    the warning names the one-line config change."""
+    report, *_ = analyze(recording[1], load_config(None), progress=False, check_layout=False)
+    assert report["bogies_without_data"] == ["B"]
+    err = capsys.readouterr().err
+    assert "bogie B carried no value" in err and "vehicle.bogies.B: {instrumented: false}" in err
+    a_vertical = [e for e in report["bogies"]["A"]["vertical"]["parameters"]]
+    assert all(e["estimate"] is None or not math.isfinite(e["estimate"]) for e in a_vertical)
+    assert all("B.carbody_" in e["reason"] for e in a_vertical), {e["reason"] for e in a_vertical}
+    motor = report["bogies"]["A"]["motor_link_1"]["parameters"]
+    assert all(e["reason"] is None and math.isfinite(e["estimate"]) for e in motor)
