@@ -36,6 +36,7 @@ direction the data have not yet pinned down (posterior std above half the prior'
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -225,3 +226,88 @@ def resolution(P: np.ndarray, P0: np.ndarray, w: np.ndarray) -> float:
     num = float(w @ P @ w)
     den = float(w @ P0 @ w)
     return float(np.sqrt(max(num, 0.0) / den)) if den > 0 else 1.0
+
+
+@dataclass(frozen=True)
+class RowResolution:
+    """How well the data so far pin down one estimate row (see :func:`near_dependence`)."""
+
+    error_gain: float  # kappa: |change of the value| / reference per unit relative equation error
+    variance_inflation: float  # VIF: (u^T P u)(u^T J u) / (u^T u)^2, 1 = orthogonal to every other column
+    partner: str | None  # the parameter most correlated with it a posteriori (None for a combination)
+    correlation: float  # their posterior correlation (0 without a partner)
+    well_determined: tuple[tuple[float, str], ...]  # (weight, parameter) of the best determined combination
+
+
+def near_dependence(J: np.ndarray, J_prior: np.ndarray, P: np.ndarray, theta: np.ndarray, rows: np.ndarray,
+                    names, quantities=None, wanted=None, group_correlation: float = 0.5) -> list[RowResolution]:
+    """Numerical near-dependence of a module's estimate rows from its RLS state, in the
+    normalised parameters theta' = theta / reference (every reference 1).
+
+    ``J`` the information (data plus prior, symmetric), ``J_prior`` the prior's part of it,
+    ``P`` = J^-1, ``theta`` theta', ``rows`` (n_rows, n) each row u with u^T theta' = value /
+    reference of the row. With the data's information J_d = J - J_prior = X'^T W X' and the
+    fitted output energy E = theta'^T J_d theta' (= sum w yhat^2):
+
+        kappa(u) = sqrt(u^T P u * E)
+
+    An error e in the module's equation (an unmodelled force, a gain error of a channel,
+    anything that leaves Y - X theta != 0 systematically) moves the row by P X'^T W e, whose size
+    is at most sqrt(u^T P u) ||e|| (Cauchy-Schwarz), i.e. by kappa * (||e|| / ||yhat||) of its
+    reference. kappa is large when the row's column is nearly a combination of the others
+    (variance inflation) or carries little of the output (a weak signal), and it does not
+    grow or shrink with time for a steady excitation (P ~ 1/t, E ~ t): it measures the
+    excitation's information, not how long it has been gathered.
+
+    VIF(u) = (u^T P u)(u^T J u) / (u^T u)^2 (for a parameter, P_jj J_jj = 1 / (1 - R_j^2) of
+    its column on the others). For a parameter j the partner is the parameter k with the largest
+    |rho_jk| = |P_jk| / sqrt(P_jj P_kk), and the well-determined combination is the
+    eigenvector of P over j and every k of the same quantity (``quantities``, per parameter;
+    None: any) with |rho_jk| >= ``group_correlation`` whose posterior variance is smallest, scaled
+    to weights summing to 1 (a mean; a contrast keeps its largest weight at 1). ``wanted``
+    (callable (kappa, vif) -> bool, None: always) says for which rows to look for that
+    combination (an eigendecomposition each)."""
+    J = np.asarray(J, float)
+    P = np.asarray(P, float)
+    th = np.asarray(theta, float)
+    Jd = J - np.asarray(J_prior, float)
+    energy = max(float(th @ Jd @ th), 0.0)
+    d = np.sqrt(np.maximum(np.diag(P), 1e-300))
+    corr = P / np.outer(d, d)
+    n = P.shape[0]
+    out = []
+    for u in np.asarray(rows, float):
+        uPu = max(float(u @ P @ u), 0.0)
+        uJu = max(float(u @ J @ u), 0.0)
+        uu = float(u @ u)
+        kappa = math.sqrt(uPu * energy)
+        vif = uPu * uJu / (uu * uu) if uu > 0 else math.inf
+        support = np.nonzero(np.abs(u) > 0)[0]
+        partner, rho, combo = None, 0.0, ()
+        if support.size == 1 and n > 1:
+            j = int(support[0])
+            r = np.abs(corr[j]).copy()
+            r[j] = -1.0
+            k = int(np.argmax(r))
+            partner, rho = names[k], float(corr[j, k])
+            group = [j] + [i for i in range(n) if i != j and abs(corr[j, i]) >= group_correlation
+                           and (quantities is None or quantities[i] == quantities[j])]
+            if len(group) > 1 and (wanted is None or wanted(kappa, vif)):
+                g = np.array(group)
+                vals, vecs = np.linalg.eigh(P[np.ix_(g, g)])
+                v = vecs[:, 0]
+                s = float(v.sum())
+                v = v / s if abs(s) > 1e-3 * float(np.abs(v).max()) else v / float(v[np.argmax(np.abs(v))])
+                combo = tuple((float(w), names[int(i)]) for w, i in sorted(zip(v, g), key=lambda t: -abs(t[0]))
+                              if abs(w) >= 0.005)
+        out.append(RowResolution(kappa, vif, partner, rho, combo))
+    return out
+
+
+def describe_combination(combo) -> str:
+    """'0.41 Ksx + 0.59 Ksy' (weights on values relative to their references)."""
+    parts = []
+    for i, (w, name) in enumerate(combo):
+        sign = "-" if w < 0 else "+"
+        parts.append(f"{'-' if w < 0 else ''}{abs(w):.2f} {name}" if i == 0 else f"{sign} {abs(w):.2f} {name}")
+    return " ".join(parts)

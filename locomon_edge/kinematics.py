@@ -218,6 +218,9 @@ class Kinematics:
         self.H = H
         Hdp = np.linalg.pinv(Hd, rcond=rcond) if H.size else np.zeros((self.index.n, 0))
         proj = Hdp @ Hd  # projector on the design row space (observed DOF space)
+        # what the layout observes is a property of its design rows: a commissioning record's gains
+        # and millimetre offsets change H^+ H by ~1e-3, which must not read as "unobserved motion"
+        self.design_projector = proj
         if np.array_equal(H, Hd):
             self.Hp = Hdp
         else:

@@ -100,6 +100,13 @@ class EstimatorSettings:
     tracking_z_threshold: float = 5.0
     tracking_confirm_s: float = 2.0
     tracking_min_change_relative: float = 0.1
+    # online resolvability and settling (core.monitor, identifiability.near_dependence; defaults
+    # justified in docs/estimation.md): a row whose error gain or variance inflation exceeds these
+    # is not resolvable; a row is settled only once its honest std is below settled_std_relative
+    # of its reference
+    max_error_gain: float = 50.0
+    max_variance_inflation: float = 10.0
+    settled_std_relative: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -421,9 +428,12 @@ def parse_estimator(sec: Section) -> EstimatorSettings:
     confirm = tsec.float("confirm_s", d.tracking_confirm_s, min=0.0)
     min_change = tsec.float("min_change_relative", d.tracking_min_change_relative, min=0.0)
     tsec.reject_unknown()
+    gain = sec.float("max_error_gain", d.max_error_gain, positive=True)
+    vif = sec.float("max_variance_inflation", d.max_variance_inflation, min=1.0)
+    std_rel = sec.float("settled_std_relative", d.settled_std_relative, positive=True)
     sec.reject_unknown()
     return EstimatorSettings(algo, lam, theta0, p0, batch, settle, min_used, noise, ratio,
-                             tracking, short, z, confirm, min_change)
+                             tracking, short, z, confirm, min_change, gain, vif, std_rel)
 
 
 def _derive_geometry(gsec: Section, vehicle: Vehicle) -> tuple[dict[str, float], dict[str, str]]:

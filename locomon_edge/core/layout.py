@@ -59,6 +59,7 @@ class ModuleRuntime:
     comp_off: int = 0  # where comp_hist starts in the core's flat compliance array
     known_src: list = None  # per known term (source module index or None, parameter index, reference); see known_sources
     layout: tuple = None  # the static rows of its estimates (see estimate_layout)
+    online_rows: tuple = None  # per estimate row its weights on the normalised theta and its reference (MonitoringCore._row_weights)
 
     @property
     def key(self) -> str:

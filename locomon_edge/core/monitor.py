@@ -42,7 +42,8 @@ from .._blas import single_threaded_blas
 from ..dsp import MotionChain
 from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
-from ..identifiability import analyse_module, unobserved_dofs
+from ..estimation.rls_kernels import PRIOR_W as RLS_PRIOR_W
+from ..identifiability import analyse_module, describe_combination, near_dependence, unobserved_dofs
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
 from ..plausibility import FramePlausibility
 from ..records import ParameterEstimate
@@ -119,10 +120,12 @@ class MonitoringCore:
             self.front = MotionFrontEnd(self.kin, self.fs_hz, sc.band_hz, sc.highpass_order, sc.lowpass_order,
                                         sc.leak_corner_hz, sc.derivative_form, sc.gravity_correction)
             proj = self.kin.Hp @ self.kin.H
+            observed = self.kin.design_projector  # the layout's observed DOF space (without the record's offsets)
         else:
             self.kin = None
             self.front = _SignalFrontEnd(n_q, self.fs_hz, sc)
             proj = np.eye(self.index.n)
+            observed = proj
         settle_s = es.settle_s if es.settle_s is not None else self.front.settling_time_s(sc.settle_tol)
         self.settle_ticks = int(round(settle_s * self.fs_hz))
         self.gap_ticks = int(round(sc.gap_settle_s * self.fs_hz))
@@ -188,7 +191,7 @@ class MonitoringCore:
                 sxx, sxy = noise(m)
                 rls.set_noise_covariance(sxx, sxy)
             m.ident = ident
-            m.resolvability = _resolvability(self.functionals[q_cols], proj, slots, ident, dof_names)
+            m.resolvability = _resolvability(self.functionals[q_cols], observed, slots, ident, dof_names)
             self.modules.append(m)
         self.bogie_names = tuple(bg.name for bg in v.bogies)
         self._bogie_columns = {b: np.array([i for i, c in enumerate(v.channels_all) if c.bogie == b], np.int64)
@@ -562,8 +565,75 @@ class MonitoringCore:
         solved in one call (:class:`~locomon_edge.core.packed.PackedEstimates`), the records built from flat lists; tracking
         estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
         if self._packed is not None:
-            return self._packed.records(self.sample_index, [self._reason(m) for m in self.modules])
-        return self._estimates_per_module()
+            out = self._packed.records(self.sample_index, [self._reason(m) for m in self.modules])
+        else:
+            out = self._estimates_per_module()
+        self._judge_online(out)
+        return out
+
+    def _judge_online(self, records: list[ParameterEstimate]) -> None:
+        """What the data so far resolve, per row, from each plain module's RLS state (in place on
+        the records, which the core has just built): a row whose error gain or variance
+        inflation (:func:`~locomon_edge.identifiability.near_dependence`) exceeds
+        ``estimator.max_error_gain`` / ``max_variance_inflation`` is ``resolvable: false`` with
+        the reason and the well-determined combination; a row is settled only when, besides the
+        core's test, it is resolvable and its honest std is at most
+        ``estimator.settled_std_relative`` of its reference (the information gathered, not the
+        time). Rows that are not identifiable or rest on an unobserved DOF keep their static
+        reason. Tracking estimators are left as they are."""
+        es = self.config.estimator
+        a = 0
+        for m in self.modules:
+            n_rows = len(m.spec.parameters) + len(m.ident.combinations)
+            rows = records[a:a + n_rows]
+            a += n_rows
+            if isinstance(m.rls, TrackingRLS) or m.rls.n_updates == 0:
+                for e in rows:
+                    e.__dict__["settled"] = False if m.rls.n_updates == 0 else e.settled
+                continue
+            U, denom = self._row_weights(m)
+            J = np.triu(m.rls.J)
+            J = J + np.triu(J, 1).T
+            J_prior = np.diag(m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info)
+            quantities = [p.quantity for p in m.spec.parameters]
+            judged = near_dependence(J, J_prior, m.rls.P, m.rls.theta, U, m.spec.names, quantities,
+                                     wanted=lambda k, v: k > es.max_error_gain or v > es.max_variance_inflation)
+            for e, r, den in zip(rows, judged, denom):
+                d = e.__dict__
+                dependent = r.variance_inflation > es.max_variance_inflation
+                if d["identifiable"] and d["resolvable"] and (r.error_gain > es.max_error_gain or dependent):
+                    d["resolvable"] = False
+                    what = (f"near-dependent (variance inflation {r.variance_inflation:.3g} > {es.max_variance_inflation:g}"
+                            + (f", posterior correlation {r.correlation:+.2f} with {r.partner})" if r.partner else ")")
+                            if dependent else "weakly determined by the data")
+                    why = (f"{what}: an error of 0.1 % of the module's output can move it by {0.1 * r.error_gain:.2g} % "
+                           f"of its reference (error gain {r.error_gain:.3g}, limit {es.max_error_gain:g})")
+                    if r.well_determined:
+                        why += f"; well determined: {describe_combination(r.well_determined)}"
+                    d["resolvable_reason"] = why
+                std_ok = bool(np.isfinite(d["std"]) and d["std"] <= es.settled_std_relative * den)
+                d["settled"] = bool(d["settled"] and d["resolvable"] and std_ok)
+
+    def _row_weights(self, m: ModuleRuntime) -> tuple[np.ndarray, np.ndarray]:
+        """Per row of module m (parameters, then combinations): u with u^T theta' = value /
+        denominator (theta' the RLS's reference-normalised parameters) and the denominator, the
+        row's reference, or for a contrast (reference near 0) the mean reference of its
+        members. Built once."""
+        cached = m.online_rows
+        if cached is not None:
+            return cached
+        n = len(m.spec.parameters)
+        W = [np.eye(n)[j] for j in range(n)] + [c.weights for c in m.ident.combinations]
+        U, den = [], []
+        for w in W:
+            ws = np.asarray(w, float) * m.scale  # weights on theta'
+            ref = float(w @ m.reference)
+            mag = float(np.sum(np.abs(ws)))
+            dn = abs(ref) if abs(ref) > 0.1 * mag else 0.5 * mag
+            U.append(ws / dn if dn > 0 else ws)
+            den.append(dn)
+        m.online_rows = (np.array(U), np.array(den))
+        return m.online_rows
 
     def _estimates_per_module(self) -> list[ParameterEstimate]:
         """:meth:`estimates` module by module through the estimators' lazy properties: the
@@ -699,11 +769,11 @@ def _resolvability(functionals: np.ndarray, projector: np.ndarray, slots: np.nda
     frequencies that dominate a displacement. A velocity row weighs the band's higher
     frequencies, where that motion is small (in the simulator the paper layout's Csy reads
     within 3 % while its Ksy reads -48...-131 %), so it stays resolvable."""
-    rows = [(np.eye(len(slots))[j], int(slots[j])) for j in range(len(slots))]
-    rows += [(c.weights, int(slots[c.members[0]])) for c in ident.combinations]
+    rows = [(functionals[j], int(slots[j])) for j in range(len(slots))]  # a parameter's row is its column's functional
+    rows += [(c.weights @ functionals, int(slots[c.members[0]])) for c in ident.combinations]
     out = []
-    for w, slot in rows:
-        missing = unobserved_dofs(w @ functionals, projector, dof_names) if slot == 0 else ()
+    for row, slot in rows:
+        missing = unobserved_dofs(row, projector, dof_names) if slot == 0 else ()
         out.append((False, f"deflection needs {', '.join(missing)}, which no sensor of the layout observes")
                    if missing else (True, None))
     return tuple(out)
