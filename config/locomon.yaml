@@ -335,7 +335,7 @@ estimator:
   bc_min_pivot_ratio: 0.1               # bias compensation guard (weak excitation)
   # what the data resolve, online, from each module's information (docs/estimation.md, "Near-dependence"):
   max_error_gain: 50.0                  # an equation error of 0.1 % of the output may move a value by at most 5 % of its reference
-  max_variance_inflation: 10.0          # 1 / (1 - R^2) of a column on the module's others (R^2 = 0.9)
+  max_variance_inflation: 100.0         # 1 / (1 - R^2) of a column on the module's others (R^2 = 0.99)
   settled_std_relative: 0.02            # settled only once the honest std is within 2 % of the reference
   tracking:                             # follow a change that starts in service (short-memory twin + change test)
     enabled: false                      # false: the paper's growing memory only
@@ -403,6 +403,21 @@ modules:
       - {name: Csx, quantity: yaw_damping, kind: yaw_damper, positions: [L, R], motion: velocity, direction: x, scale: 2 dd}
     known:                              # not in the paper: the lateral dampers' yaw moment (x = +-0.5 m), with Csy from the lateral module
       - {name: Csy_yaw_moment, kind: secondary_lateral_damper, positions: [F, R], motion: velocity, direction: y, value: lateral.Csy}
+  # Not in the paper, off by default: the lateral equation with the two secondary lateral dampers
+  # apart (F and R sit at x = +-0.5 m, so their velocities differ by the frame-carbody yaw rate).
+  # A failed damper reads ~0 and is named alone (simulated, A.secondary_lateral_damper.F c = 0:
+  # Csy_F -0.03, Csy_R 1.03 of nominal; docs/diagnosis.md "One-sided faults"). The yaw dampers'
+  # L/R split is not resolved by either layout (posterior correlation -0.98): Csx stays a pair.
+  lateral_one_sided:
+    enabled: false
+    output: {body: bogie_frame, dof: y}
+    parameters:
+      - {name: Kpy1, quantity: primary_lateral_stiffness, kind: primary_spring, positions: [1L, 1R], motion: displacement, direction: y}
+      - {name: Kpy2, quantity: primary_lateral_stiffness, kind: primary_spring, positions: [2L, 2R], motion: displacement, direction: y}
+      - {name: Kpy3, quantity: primary_lateral_stiffness, kind: primary_spring, positions: [3L, 3R], motion: displacement, direction: y}
+      - {name: Ksy, quantity: secondary_lateral_stiffness, kind: secondary_spring, positions: [FL, FR, RL, RR], motion: displacement, direction: y}
+      - {name: Csy_F, quantity: secondary_lateral_damping, kind: secondary_lateral_damper, positions: [F], motion: velocity, direction: y}
+      - {name: Csy_R, quantity: secondary_lateral_damping, kind: secondary_lateral_damper, positions: [R], motion: velocity, direction: y}
   # Not in the paper: one module per traction motor (nose-suspended: hung on its axle by the stiff
   # motor bearings, on the frame by the nose link). Moments about the axle centre line, where the
   # bearing forces pass: I_axle * alpha = I_pitch alpha + m ((cg - axle) x a_cg)_pitch

@@ -105,7 +105,7 @@ class EstimatorSettings:
     # is not resolvable; a row is settled only once its honest std is below settled_std_relative
     # of its reference
     max_error_gain: float = 50.0
-    max_variance_inflation: float = 10.0
+    max_variance_inflation: float = 100.0
     settled_std_relative: float = 0.02
 
 

@@ -2,6 +2,7 @@
 
     python tools/accuracy_table.py [--work DIR] [--duration-s S] [--reuse] [--page PAGE.md | --no-page] [--json OUT.json]
                                    [--systematic-draws K]
+    python tools/accuracy_table.py --speeds [--work DIR] [--reuse]      # the 40-120 km/h sweep only
 
 Simulates (with the default sensor errors on) `fault-free` (track seeds 1 and 2) and
 `paper-fault-case` (plus, as one-line quasi-static checks, `curve-left-r600` and
@@ -414,6 +415,71 @@ def main(work: Path, duration_s: float | None, reuse: bool, page: Path | None, j
     return 0
 
 
+# --speeds: the fault-free run at 40-120 km/h (scenarios fault-free-<v>kmh.yaml and fault-free.yaml),
+# recommended layout with the run's commissioning record: a settled estimate must meet its class
+SPEED_CASES = [(40, "fault-free-40kmh.yaml"), (70, "fault-free-70kmh.yaml"), (100, "fault-free.yaml"),
+               (120, "fault-free-120kmh.yaml")]
+SPEEDS_BEGIN = "<!-- accuracy-speeds:begin -->"
+SPEEDS_END = "<!-- accuracy-speeds:end -->"
+
+
+def speed_sweep(work: Path, duration_s: float | None, reuse: bool) -> dict:
+    """Per speed: every bounded estimate's error, settled and resolvable flags (recommended layout,
+    with the record)."""
+    from locomon_edge.analyze import analyze, load_truth
+
+    out: dict = {"speeds": {}, "timing_s": {}}
+    for v, scenario in SPEED_CASES:
+        d = work / f"speed_{v}kmh"
+        out["timing_s"][f"simulate {v} km/h"] = simulate(d, scenario, {}, duration_s, reuse)
+        truth = load_truth(d / "truth.json")
+        t0 = time.perf_counter()
+        rep, _, _ = analyze(d / "channels.npz", config_for("recommended", d / "commissioning.yaml"), truth, progress=False)
+        out["timing_s"][f"analyze {v} km/h"] = time.perf_counter() - t0
+        rows = {}
+        for (b, m, name), e in entries(rep).items():
+            bound = bound_of(m, name)
+            if bound is None or e.get("error_pct") is None:
+                continue
+            rows[f"{b}.{m}.{name}"] = {"error_pct": e["error_pct"], "bound_pct": bound, "settled": e["settled"],
+                                       "resolvable": e["resolvable"], "resolvable_reason": e["resolvable_reason"]}
+        out["speeds"][str(v)] = {"duration_s": truth["duration_s"], "rows": rows}
+    return out
+
+
+def summarise_speeds(res: dict) -> str:
+    """One line per speed (settled within / outside the class, not settled, not resolvable) and the
+    misses named."""
+    lines = ["| speed | run | bounded estimates | settled, within class | **settled, outside class** | not settled | "
+             "not resolvable | outside class but not settled (named) |", "|---|---|---|---|---|---|---|---|"]
+    for v, case in res["speeds"].items():
+        rows = case["rows"]
+        ok = [k for k, r in rows.items() if r["settled"] and abs(r["error_pct"]) <= r["bound_pct"]]
+        bad = [k for k, r in rows.items() if r["settled"] and abs(r["error_pct"]) > r["bound_pct"]]
+        unres = [k for k, r in rows.items() if not r["resolvable"]]
+        unset = [k for k, r in rows.items() if not r["settled"] and r["resolvable"]]
+        held = [f"{k} {rows[k]['error_pct']:+.1f}" for k in rows
+                if not rows[k]["settled"] and abs(rows[k]["error_pct"]) > rows[k]["bound_pct"]]
+        named_bad = ", ".join(f"{k} {rows[k]['error_pct']:+.1f}" for k in bad)
+        lines.append(f"| {v} km/h | {case['duration_s']:.0f} s | {len(rows)} | {len(ok)} | {len(bad)}"
+                     + (f" ({named_bad})" if bad else "") + f" | {len(unset)} | {len(unres)} | {', '.join(held) or '—'} |")
+    return "\n".join(lines)
+
+
+def main_speeds(work: Path, duration_s: float | None, reuse: bool, page: Path | None, json_out: Path) -> int:
+    t0 = time.perf_counter()
+    res = speed_sweep(work, duration_s, reuse)
+    res["total_s"] = time.perf_counter() - t0
+    table = summarise_speeds(res)
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    json_out.write_text(json.dumps(res, indent=1))
+    if page:
+        replace_between(page, SPEEDS_BEGIN, SPEEDS_END, table)
+    print(table)
+    print(f"-> {json_out} ({res['total_s']:.0f} s)")
+    return 0
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/locomon_accuracy"))
@@ -424,5 +490,10 @@ if __name__ == "__main__":
     ap.add_argument("--json", type=Path, default=RESULTS_DIR / "accuracy.json")
     ap.add_argument("--systematic-draws", type=int, default=6, metavar="K",
                     help="commissioning records redrawn within their tolerance per run for the systematic std (0: off)")
+    ap.add_argument("--speeds", action="store_true",
+                    help="only the speed sweep (fault-free at 40, 70, 100, 120 km/h; its own block and JSON)")
     a = ap.parse_args()
+    if a.speeds:
+        sys.exit(main_speeds(a.work, a.duration_s, a.reuse, None if a.no_page else a.page,
+                             RESULTS_DIR / "accuracy_speeds.json" if a.json == RESULTS_DIR / "accuracy.json" else a.json))
     sys.exit(main(a.work, a.duration_s, a.reuse, None if a.no_page else a.page, a.json, a.systematic_draws))

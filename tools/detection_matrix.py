@@ -5,7 +5,7 @@
 
 For each layout it runs, with the simulator's default sensor errors:
 
-* fault-free runs on seeds never used for tuning (80-120 km/h, track classes 4 and 5, a route
+* fault-free runs on seeds never used for tuning (40, 70 and 80-120 km/h, track classes 4 and 5, a route
   with curves with cant and a speed profile with traction and braking): false alarms, the worst
   deviation-to-threshold ratio max |r - 1| / |limit - 1| over settled verdicts and fault bands
   (goal <= 0.5), and the false-alarm rate per 10,000 km; a training run (seed 1, the paper's
@@ -337,10 +337,13 @@ def run_layout(layout, full, onset_s, log):
     out = {"layout": layout}
     # --- fault-free
     if full:
-        # 80, 90, 100, 110 and 120 km/h on track classes 4 and 5; every fourth run the curvy route
+        # 80, 90, 100, 110 and 120 km/h on track classes 4 and 5; every fourth run the curvy route (and 40, 70 below)
         specs = [(80 + 10 * (i % 5), 4 + (i % 2), i % 4 == 3) for i in range(20)]
     else:
         specs = [(80, 4, False), (120, 5, False), (100, 5, True)]
+    # low speed: 40 and 70 km/h (excitation moves below the band; estimates must say they have not
+    # settled rather than alarm)
+    specs += [(40, 4, False), (70, 5, False)] + ([(40, 5, False), (70, 4, False)] if full else [])
     ff = []
     for i, (v, cls, curvy) in enumerate(specs):
         seed = 301 + i  # never used for tuning (training: seeds 1-7)
@@ -472,7 +475,7 @@ def main(layouts=("recommended", "paper"), full=False, json_path=None, page=None
     result = {
         "full": full,
         "reduced": None if full else (
-            "3 unseen fault-free runs of 60 s (full: 20 of 150 s), one training run, the sweep on both bogies "
+            "5 unseen fault-free runs of 60 s, two at 40 and 70 km/h (full: 24 of 150 s), one training run, the sweep on both bogies "
             f"with runs of 60 s, in-service onset at {onset:g} s after a 60 s healthy "
             "run (full: 600 s)"),
         "commissioning": COMMISSIONING,

@@ -566,10 +566,9 @@ class MonitoringCore:
         estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
         if self._packed is not None:
             out = self._packed.records(self.sample_index, [self._reason(m) for m in self.modules])
-        else:
-            out = self._estimates_per_module()
-        self._judge_online(out)
-        return out
+            self._judge_online(out)
+            return out
+        return self._estimates_per_module()
 
     def _judge_online(self, records: list[ParameterEstimate]) -> None:
         """What the data so far resolve, per row, from each plain module's RLS state (in place on
@@ -679,6 +678,7 @@ class MonitoringCore:
                 d["frozen"] = frozen
                 d["reason"] = reason
                 out.append(e)
+        self._judge_online(out)
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:

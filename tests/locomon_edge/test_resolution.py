@@ -62,10 +62,10 @@ def test_near_dependence_measures_inflation_correlation_and_the_error_bound():
     assert describe_combination(((0.5, "K1"), (-0.5, "K2"))) == "0.50 K1 - 0.50 K2"
 
 
-def _drive(cfg, make_signals, n=30000, seed=4):
+def _drive(cfg, make_signals, n=30000, seed=4, truth=None):
     """The core on synthetic true motions: smoothed noise per quantity (each column divided by its
     reference), edited by ``make_signals(core, sig)``, the output the reference forces plus 5 %
-    noise."""
+    noise; ``truth`` {(module key, parameter): factor of its reference} for a faulty element."""
     core = MonitoringCore(cfg, source="motions")
     rng = np.random.default_rng(seed)
     sig = np.apply_along_axis(lambda x: np.convolve(x, np.hanning(40), "same"), 0,
@@ -74,7 +74,8 @@ def _drive(cfg, make_signals, n=30000, seed=4):
         sig[:, m.q_cols] /= m.scale
     make_signals(core, sig)
     for m in core.modules:
-        force = sig[:, m.q_cols] @ m.reference
+        theta = m.reference * np.array([(truth or {}).get((m.key, p), 1.0) for p in m.spec.names])
+        force = sig[:, m.q_cols] @ theta
         for k in range(m.known_cols.size):
             force += m.known_ref[k] * sig[:, m.known_cols[k]]
         force += 0.05 * np.std(force) * np.convolve(rng.normal(size=n), np.hanning(40), "same") / 4
@@ -116,7 +117,6 @@ def test_near_dependent_estimates_are_not_resolvable_and_name_the_combination(ra
     assert est[("A", "lateral", "Kpy3")].settled and est[("B", "lateral", "Kpy1")].settled
     # the packed and the per-module paths judge alike
     again = core._estimates_per_module()
-    core._judge_online(again)
     assert [(e.resolvable, e.resolvable_reason, e.settled) for e in again] == \
         [(e.resolvable, e.resolvable_reason, e.settled) for e in core.estimates()]
     from locomon_edge.protocol import estimate_dict
@@ -175,3 +175,21 @@ def test_a_commissioning_record_does_not_make_observed_motion_unresolvable(raw, 
     assert any(c.gain != 1.0 for c in cfg.vehicle.channels_all)  # the record is applied
     core = MonitoringCore(cfg)
     assert not [(m.key, ok) for m in core.modules for ok, _ in m.resolvability if not ok]
+
+
+def test_the_one_sided_lateral_module_names_the_failed_damper(raw):
+    """modules.lateral_one_sided (off by default) estimates the two secondary lateral dampers apart:
+    with the front one failed it reads ~0 and the rear one its reference, each record naming its
+    own element, resolvable and settled; the pair in the paper's module reads the mean."""
+    data = copy.deepcopy(raw)
+    data["modules"]["yaw"]["known"][0]["value"] = "reference"
+    assert data["modules"]["lateral_one_sided"]["enabled"] is False
+    data["modules"]["lateral_one_sided"]["enabled"] = True
+    core, est = _drive(parse_config(data, DEFAULT_CONFIG), lambda c, s: None,
+                       truth={("A.lateral_one_sided", "Csy_F"): 0.0, ("A.lateral", "Csy"): 0.5})
+    front, rear = est[("A", "lateral_one_sided", "Csy_F")], est[("A", "lateral_one_sided", "Csy_R")]
+    assert front.elements == ("A.secondary_lateral_damper.F",) and rear.elements == ("A.secondary_lateral_damper.R",)
+    assert abs(front.estimate) < 0.03 * front.reference and rear.estimate == pytest.approx(rear.reference, rel=0.03)
+    assert front.resolvable and rear.resolvable and front.settled and rear.settled
+    pair = est[("A", "lateral", "Csy")]
+    assert pair.estimate == pytest.approx(0.5 * pair.reference, rel=0.03)
