@@ -267,41 +267,68 @@ def near_dependence(J: np.ndarray, J_prior: np.ndarray, P: np.ndarray, theta: np
     to weights summing to 1 (a mean; a contrast keeps its largest weight at 1). ``wanted``
     (callable (kappa, vif) -> bool, None: always) says for which rows to look for that
     combination (an eigendecomposition each)."""
-    J = np.asarray(J, float)
-    P = np.asarray(P, float)
-    th = np.asarray(theta, float)
-    Jd = J - np.asarray(J_prior, float)
-    energy = max(float(th @ Jd @ th), 0.0)
-    d = np.sqrt(np.maximum(np.diag(P), 1e-300))
-    corr = P / np.outer(d, d)
-    n = P.shape[0]
+    kappa, vif, corr = row_statistics(J, J_prior, P, theta, rows)
+    single = single_parameter(rows)
+    partner_of = best_partner(corr)
     out = []
-    for u in np.asarray(rows, float):
-        uPu = max(float(u @ P @ u), 0.0)
-        uJu = max(float(u @ J @ u), 0.0)
-        uu = float(u @ u)
-        kappa = math.sqrt(uPu * energy)
-        vif = uPu * uJu / (uu * uu) if uu > 0 else math.inf
-        support = np.nonzero(np.abs(u) > 0)[0]
+    for r, j in enumerate(single):
         partner, rho, combo = None, 0.0, ()
-        if support.size == 1 and n > 1:
-            j = int(support[0])
-            r = np.abs(corr[j]).copy()
-            r[j] = -1.0
-            k = int(np.argmax(r))
+        if j >= 0 and partner_of[j] >= 0:
+            k = int(partner_of[j])
             partner, rho = names[k], float(corr[j, k])
-            group = [j] + [i for i in range(n) if i != j and abs(corr[j, i]) >= group_correlation
-                           and (quantities is None or quantities[i] == quantities[j])]
-            if len(group) > 1 and (wanted is None or wanted(kappa, vif)):
-                g = np.array(group)
-                vals, vecs = np.linalg.eigh(P[np.ix_(g, g)])
-                v = vecs[:, 0]
-                s = float(v.sum())
-                v = v / s if abs(s) > 1e-3 * float(np.abs(v).max()) else v / float(v[np.argmax(np.abs(v))])
-                combo = tuple((float(w), names[int(i)]) for w, i in sorted(zip(v, g), key=lambda t: -abs(t[0]))
-                              if abs(w) >= 0.005)
-        out.append(RowResolution(kappa, vif, partner, rho, combo))
+            if wanted is None or wanted(float(kappa[r]), float(vif[r])):
+                combo = well_determined_combination(np.asarray(P, float), corr, int(j), names, quantities, group_correlation)
+        out.append(RowResolution(float(kappa[r]), float(vif[r]), partner, rho, combo))
     return out
+
+
+def row_statistics(J, J_prior, P, theta, rows):
+    """(kappa, VIF per row, the posterior correlation matrix) of :func:`near_dependence`, vectorised."""
+    P = np.asarray(P, float)
+    J = np.asarray(J, float)
+    th = np.asarray(theta, float)
+    U = np.asarray(rows, float)
+    energy = max(float(th @ J @ th - th @ np.asarray(J_prior, float) @ th), 0.0)
+    uPu = np.maximum(np.einsum("ij,ij->i", U @ P, U), 0.0)
+    uJu = np.maximum(np.einsum("ij,ij->i", U @ J, U), 0.0)
+    uu = np.einsum("ij,ij->i", U, U)
+    kappa = np.sqrt(uPu * energy)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vif = np.where(uu > 0, uPu * uJu / (uu * uu), np.inf)
+    d = np.sqrt(np.maximum(np.diag(P), 1e-300))
+    return kappa, vif, P / np.outer(d, d)
+
+
+def single_parameter(rows) -> np.ndarray:
+    """Per row the index of its one parameter, -1 for a combination of several."""
+    U = np.asarray(rows, float)
+    nz = U != 0
+    return np.where(nz.sum(axis=1) == 1, np.argmax(nz, axis=1), -1)
+
+
+def best_partner(corr) -> np.ndarray:
+    """Per parameter the other parameter most correlated with it a posteriori (-1 alone)."""
+    c = np.abs(np.asarray(corr, float)).copy()
+    if c.shape[0] < 2:
+        return np.full(c.shape[0], -1)
+    np.fill_diagonal(c, -1.0)
+    return np.argmax(c, axis=1)
+
+
+def well_determined_combination(P, corr, j, names, quantities, group_correlation):
+    """The least-variance combination of parameter j and its correlated partners (see
+    :func:`near_dependence`), as ((weight, name), ...) largest first; () without partners."""
+    n = P.shape[0]
+    group = [j] + [i for i in range(n) if i != j and abs(corr[j, i]) >= group_correlation
+                   and (quantities is None or quantities[i] == quantities[j])]
+    if len(group) < 2:
+        return ()
+    g = np.array(group)
+    _, vecs = np.linalg.eigh(P[np.ix_(g, g)])
+    v = vecs[:, 0]
+    s = float(v.sum())
+    v = v / s if abs(s) > 1e-3 * float(np.abs(v).max()) else v / float(v[np.argmax(np.abs(v))])
+    return tuple((float(w), names[int(i)]) for w, i in sorted(zip(v, g), key=lambda t: -abs(t[0])) if abs(w) >= 0.005)
 
 
 def describe_combination(combo) -> str:

@@ -43,7 +43,8 @@ from ..dsp import MotionChain
 from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
 from ..estimation.rls_kernels import PRIOR_W as RLS_PRIOR_W
-from ..identifiability import analyse_module, describe_combination, near_dependence, unobserved_dofs
+from ..identifiability import (analyse_module, best_partner, describe_combination, row_statistics, single_parameter,
+                               unobserved_dofs, well_determined_combination)
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
 from ..plausibility import FramePlausibility
 from ..records import ParameterEstimate
@@ -590,34 +591,46 @@ class MonitoringCore:
                 for e in rows:
                     e.__dict__["settled"] = False if m.rls.n_updates == 0 else e.settled
                 continue
-            U, denom = self._row_weights(m)
+            U, denom, single = self._row_weights(m)
             J = np.triu(m.rls.J)
             J = J + np.triu(J, 1).T
+            P = m.rls.P
             J_prior = np.diag(m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info)
-            quantities = [p.quantity for p in m.spec.parameters]
-            judged = near_dependence(J, J_prior, m.rls.P, m.rls.theta, U, m.spec.names, quantities,
-                                     wanted=lambda k, v: k > es.max_error_gain or v > es.max_variance_inflation)
-            for e, r, den in zip(rows, judged, denom):
+            kappa, vif, corr = row_statistics(J, J_prior, P, m.rls.theta, U)
+            flag = (kappa > es.max_error_gain) | (vif > es.max_variance_inflation)
+            partner = best_partner(corr) if flag.any() else None
+            std_lim = es.settled_std_relative * denom
+            for r, e in enumerate(rows):
                 d = e.__dict__
-                dependent = r.variance_inflation > es.max_variance_inflation
-                if d["identifiable"] and d["resolvable"] and (r.error_gain > es.max_error_gain or dependent):
+                if flag[r] and d["identifiable"] and d["resolvable"]:
                     d["resolvable"] = False
-                    what = (f"near-dependent (variance inflation {r.variance_inflation:.3g} > {es.max_variance_inflation:g}"
-                            + (f", posterior correlation {r.correlation:+.2f} with {r.partner})" if r.partner else ")")
-                            if dependent else "weakly determined by the data")
-                    why = (f"{what}: an error of 0.1 % of the module's output can move it by {0.1 * r.error_gain:.2g} % "
-                           f"of its reference (error gain {r.error_gain:.3g}, limit {es.max_error_gain:g})")
-                    if r.well_determined:
-                        why += f"; well determined: {describe_combination(r.well_determined)}"
-                    d["resolvable_reason"] = why
-                std_ok = bool(np.isfinite(d["std"]) and d["std"] <= es.settled_std_relative * den)
-                d["settled"] = bool(d["settled"] and d["resolvable"] and std_ok)
+                    d["resolvable_reason"] = self._unresolved_reason(m, P, corr, int(single[r]), partner,
+                                                                     float(kappa[r]), float(vif[r]))
+                if d["settled"]:
+                    d["settled"] = bool(d["resolvable"] and d["std"] <= std_lim[r])
 
-    def _row_weights(self, m: ModuleRuntime) -> tuple[np.ndarray, np.ndarray]:
+    def _unresolved_reason(self, m: ModuleRuntime, P, corr, j: int, partner, kappa: float, vif: float) -> str:
+        """The text of a row the data do not resolve (see :meth:`_judge_online`)."""
+        es = self.config.estimator
+        names = m.spec.names
+        if vif > es.max_variance_inflation:
+            what = f"near-dependent (variance inflation {vif:.3g} > {es.max_variance_inflation:g}"
+            what += f", posterior correlation {corr[j, partner[j]]:+.2f} with {names[partner[j]]})" if j >= 0 else ")"
+        else:
+            what = "weakly determined by the data"
+        why = (f"{what}: an error of 0.1 % of the module's output can move it by {0.1 * kappa:.2g} % "
+               f"of its reference (error gain {kappa:.3g}, limit {es.max_error_gain:g})")
+        if j >= 0:
+            combo = well_determined_combination(np.asarray(P), corr, j, names, [p.quantity for p in m.spec.parameters], 0.5)
+            if combo:
+                why += f"; well determined: {describe_combination(combo)}"
+        return why
+
+    def _row_weights(self, m: ModuleRuntime) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per row of module m (parameters, then combinations): u with u^T theta' = value /
-        denominator (theta' the RLS's reference-normalised parameters) and the denominator, the
-        row's reference, or for a contrast (reference near 0) the mean reference of its
-        members. Built once."""
+        denominator (theta' the RLS's reference-normalised parameters), the denominator (the
+        row's reference, or for a contrast, reference near 0, the mean reference of its members)
+        and the row's one parameter (-1 for a combination). Built once."""
         cached = m.online_rows
         if cached is not None:
             return cached
@@ -631,7 +644,8 @@ class MonitoringCore:
             dn = abs(ref) if abs(ref) > 0.1 * mag else 0.5 * mag
             U.append(ws / dn if dn > 0 else ws)
             den.append(dn)
-        m.online_rows = (np.array(U), np.array(den))
+        U = np.array(U)
+        m.online_rows = (U, np.array(den), single_parameter(U))
         return m.online_rows
 
     def _estimates_per_module(self) -> list[ParameterEstimate]:
