@@ -24,9 +24,14 @@ class ParameterEstimate:
     A.frame_FL.z missing", ...; None for a value updated in the last block.
 
     ``resolvable`` is False when the value is identifiable from what the layout observes but
-    rests on a body motion no sensor measures (the chain takes it as zero): such a value is
-    never ``settled``, diagnosis does not act on it, and ``resolvable_reason`` says which
-    motion is missing (:func:`~locomon_edge.identifiability.unobserved_dofs`)."""
+    rests on a body motion no sensor measures (the chain takes it as zero;
+    :func:`~locomon_edge.identifiability.unobserved_dofs`), or when the data gathered so far do not
+    separate it: near-dependent on other columns or weakly determined, its error gain or variance
+    inflation beyond the ``estimator`` limits (:func:`~locomon_edge.identifiability.near_dependence`).
+    Such a value is never ``settled`` and diagnosis does not act on it; ``resolvable_reason`` says
+    which motion is missing, or how far an equation error can move the value and which combination
+    is well determined instead. ``settled`` also needs the honest std within
+    ``estimator.settled_std_relative`` of the reference."""
 
     bogie: str  # "A" | "B"
     module: str  # "vertical" | "lateral" | "yaw"

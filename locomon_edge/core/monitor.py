@@ -562,7 +562,8 @@ class MonitoringCore:
 
         Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
         solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
-        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. Plain estimators are
+        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5, and (:meth:`_judge_online`)
+        resolvable by the data with std <= ``estimator.settled_std_relative`` of the reference. Plain estimators are
         solved in one call (:class:`~locomon_edge.core.packed.PackedEstimates`), the records built from flat lists; tracking
         estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
         if self._packed is not None:
