@@ -267,7 +267,8 @@ def near_dependence(J: np.ndarray, J_prior: np.ndarray, P: np.ndarray, theta: np
     to weights summing to 1 (a mean; a contrast keeps its largest weight at 1). ``wanted``
     (callable (kappa, vif) -> bool, None: always) says for which rows to look for that
     combination (an eigendecomposition each)."""
-    kappa, vif, corr = row_statistics(J, J_prior, P, theta, rows)
+    kappa, vif = row_statistics(J, J_prior, P, theta, rows)
+    corr = posterior_correlation(P)
     single = single_parameter(rows)
     partner_of = best_partner(corr)
     out = []
@@ -283,20 +284,29 @@ def near_dependence(J: np.ndarray, J_prior: np.ndarray, P: np.ndarray, theta: np
 
 
 def row_statistics(J, J_prior, P, theta, rows):
-    """(kappa, VIF per row, the posterior correlation matrix) of :func:`near_dependence`, vectorised."""
+    """(kappa, VIF) per row of :func:`near_dependence`, vectorised. ``J_prior`` the prior's part of
+    J, a matrix or its diagonal."""
     P = np.asarray(P, float)
     J = np.asarray(J, float)
     th = np.asarray(theta, float)
     U = np.asarray(rows, float)
-    energy = max(float(th @ J @ th - th @ np.asarray(J_prior, float) @ th), 0.0)
+    Jp = np.asarray(J_prior, float)
+    prior = float(th @ Jp @ th) if Jp.ndim == 2 else float((th * Jp) @ th)
+    energy = max(float(th @ J @ th) - prior, 0.0)
     uPu = np.maximum(np.einsum("ij,ij->i", U @ P, U), 0.0)
     uJu = np.maximum(np.einsum("ij,ij->i", U @ J, U), 0.0)
     uu = np.einsum("ij,ij->i", U, U)
     kappa = np.sqrt(uPu * energy)
     with np.errstate(divide="ignore", invalid="ignore"):
         vif = np.where(uu > 0, uPu * uJu / (uu * uu), np.inf)
+    return kappa, vif
+
+
+def posterior_correlation(P) -> np.ndarray:
+    """rho_jk = P_jk / sqrt(P_jj P_kk)."""
+    P = np.asarray(P, float)
     d = np.sqrt(np.maximum(np.diag(P), 1e-300))
-    return kappa, vif, P / np.outer(d, d)
+    return P / np.outer(d, d)
 
 
 def single_parameter(rows) -> np.ndarray:

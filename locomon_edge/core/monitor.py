@@ -43,8 +43,8 @@ from ..dsp import MotionChain
 from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
 from ..estimation.rls_kernels import PRIOR_W as RLS_PRIOR_W
-from ..identifiability import (analyse_module, best_partner, describe_combination, row_statistics, single_parameter,
-                               unobserved_dofs, well_determined_combination)
+from ..identifiability import (analyse_module, best_partner, describe_combination, posterior_correlation, row_statistics,
+                               single_parameter, unobserved_dofs, well_determined_combination)
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
 from ..plausibility import FramePlausibility
 from ..records import ParameterEstimate
@@ -596,10 +596,10 @@ class MonitoringCore:
             J = np.triu(m.rls.J)
             J = J + np.triu(J, 1).T
             P = m.rls.P
-            J_prior = np.diag(m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info)
-            kappa, vif, corr = row_statistics(J, J_prior, P, m.rls.theta, U)
+            kappa, vif = row_statistics(J, m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info, P, m.rls.theta, U)
             flag = (kappa > es.max_error_gain) | (vif > es.max_variance_inflation)
-            partner = best_partner(corr) if flag.any() else None
+            corr = posterior_correlation(P) if flag.any() else None
+            partner = best_partner(corr) if corr is not None else None
             std_lim = es.settled_std_relative * denom
             for r, e in enumerate(rows):
                 d = e.__dict__
