@@ -42,7 +42,9 @@ from .._blas import single_threaded_blas
 from ..dsp import MotionChain
 from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
-from ..identifiability import analyse_module, unobserved_dofs
+from ..estimation.rls_kernels import PRIOR_W as RLS_PRIOR_W
+from ..identifiability import (analyse_module, best_partner, describe_combination, posterior_correlation, row_statistics,
+                               single_parameter, unobserved_dofs, well_determined_combination)
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
 from ..plausibility import FramePlausibility
 from ..records import ParameterEstimate
@@ -119,10 +121,12 @@ class MonitoringCore:
             self.front = MotionFrontEnd(self.kin, self.fs_hz, sc.band_hz, sc.highpass_order, sc.lowpass_order,
                                         sc.leak_corner_hz, sc.derivative_form, sc.gravity_correction)
             proj = self.kin.Hp @ self.kin.H
+            observed = self.kin.design_projector  # the layout's observed DOF space (without the record's offsets)
         else:
             self.kin = None
             self.front = _SignalFrontEnd(n_q, self.fs_hz, sc)
             proj = np.eye(self.index.n)
+            observed = proj
         settle_s = es.settle_s if es.settle_s is not None else self.front.settling_time_s(sc.settle_tol)
         self.settle_ticks = int(round(settle_s * self.fs_hz))
         self.gap_ticks = int(round(sc.gap_settle_s * self.fs_hz))
@@ -188,7 +192,7 @@ class MonitoringCore:
                 sxx, sxy = noise(m)
                 rls.set_noise_covariance(sxx, sxy)
             m.ident = ident
-            m.resolvability = _resolvability(self.functionals[q_cols], proj, slots, ident, dof_names)
+            m.resolvability = _resolvability(self.functionals[q_cols], observed, slots, ident, dof_names)
             self.modules.append(m)
         self.bogie_names = tuple(bg.name for bg in v.bogies)
         self._bogie_columns = {b: np.array([i for i, c in enumerate(v.channels_all) if c.bogie == b], np.int64)
@@ -558,12 +562,92 @@ class MonitoringCore:
 
         Per module (S = diag(scale); cov = S C S, P = S P_n S, P0 = S diag(p0) S from the scaled
         solution): std_j = sqrt(cov_jj); a combination w: w theta, sqrt(w^T cov w); settled when
-        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5. Plain estimators are
+        used, identifiable and resolution sqrt(w^T P w / w^T P0 w) < 0.5, and (:meth:`_judge_online`)
+        resolvable by the data with std <= ``estimator.settled_std_relative`` of the reference. Plain estimators are
         solved in one call (:class:`~locomon_edge.core.packed.PackedEstimates`), the records built from flat lists; tracking
         estimators go module by module (:meth:`_estimates_per_module`, the twin: same bits)."""
         if self._packed is not None:
-            return self._packed.records(self.sample_index, [self._reason(m) for m in self.modules])
+            out = self._packed.records(self.sample_index, [self._reason(m) for m in self.modules])
+            self._judge_online(out)
+            return out
         return self._estimates_per_module()
+
+    def _judge_online(self, records: list[ParameterEstimate]) -> None:
+        """What the data so far resolve, per row, from each plain module's RLS state (in place on
+        the records, which the core has just built): a row whose error gain or variance
+        inflation (:func:`~locomon_edge.identifiability.near_dependence`) exceeds
+        ``estimator.max_error_gain`` / ``max_variance_inflation`` is ``resolvable: false`` with
+        the reason and the well-determined combination; a row is settled only when, besides the
+        core's test, it is resolvable and its honest std is at most
+        ``estimator.settled_std_relative`` of its reference (the information gathered, not the
+        time). Rows that are not identifiable or rest on an unobserved DOF keep their static
+        reason. Tracking estimators are left as they are."""
+        es = self.config.estimator
+        a = 0
+        for m in self.modules:
+            n_rows = len(m.spec.parameters) + len(m.ident.combinations)
+            rows = records[a:a + n_rows]
+            a += n_rows
+            if isinstance(m.rls, TrackingRLS) or m.rls.n_updates == 0:
+                for e in rows:
+                    e.__dict__["settled"] = False if m.rls.n_updates == 0 else e.settled
+                continue
+            U, denom, single = self._row_weights(m)
+            J = np.triu(m.rls.J)
+            J = J + np.triu(J, 1).T
+            P = m.rls.P
+            kappa, vif = row_statistics(J, m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info, P, m.rls.theta, U)
+            flag = (kappa > es.max_error_gain) | (vif > es.max_variance_inflation)
+            corr = posterior_correlation(P) if flag.any() else None
+            partner = best_partner(corr) if corr is not None else None
+            std_lim = es.settled_std_relative * denom
+            for r, e in enumerate(rows):
+                d = e.__dict__
+                if flag[r] and d["identifiable"] and d["resolvable"]:
+                    d["resolvable"] = False
+                    d["resolvable_reason"] = self._unresolved_reason(m, P, corr, int(single[r]), partner,
+                                                                     float(kappa[r]), float(vif[r]))
+                if d["settled"]:
+                    d["settled"] = bool(d["resolvable"] and d["std"] <= std_lim[r])
+
+    def _unresolved_reason(self, m: ModuleRuntime, P, corr, j: int, partner, kappa: float, vif: float) -> str:
+        """The text of a row the data do not resolve (see :meth:`_judge_online`)."""
+        es = self.config.estimator
+        names = m.spec.names
+        if vif > es.max_variance_inflation:
+            what = f"near-dependent (variance inflation {vif:.3g} > {es.max_variance_inflation:g}"
+            what += f", posterior correlation {corr[j, partner[j]]:+.2f} with {names[partner[j]]})" if j >= 0 else ")"
+        else:
+            what = "weakly determined by the data"
+        why = (f"{what}: an error of 0.1 % of the module's output can move it by {0.1 * kappa:.2g} % "
+               f"of its reference (error gain {kappa:.3g}, limit {es.max_error_gain:g})")
+        if j >= 0:
+            combo = well_determined_combination(np.asarray(P), corr, j, names, [p.quantity for p in m.spec.parameters], 0.5)
+            if combo:
+                why += f"; well determined: {describe_combination(combo)}"
+        return why
+
+    def _row_weights(self, m: ModuleRuntime) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per row of module m (parameters, then combinations): u with u^T theta' = value /
+        denominator (theta' the RLS's reference-normalised parameters), the denominator (the
+        row's reference, or for a contrast, reference near 0, the mean reference of its members)
+        and the row's one parameter (-1 for a combination). Built once."""
+        cached = m.online_rows
+        if cached is not None:
+            return cached
+        n = len(m.spec.parameters)
+        W = [np.eye(n)[j] for j in range(n)] + [c.weights for c in m.ident.combinations]
+        U, den = [], []
+        for w in W:
+            ws = np.asarray(w, float) * m.scale  # weights on theta'
+            ref = float(w @ m.reference)
+            mag = float(np.sum(np.abs(ws)))
+            dn = abs(ref) if abs(ref) > 0.1 * mag else 0.5 * mag
+            U.append(ws / dn if dn > 0 else ws)
+            den.append(dn)
+        U = np.array(U)
+        m.online_rows = (U, np.array(den), single_parameter(U))
+        return m.online_rows
 
     def _estimates_per_module(self) -> list[ParameterEstimate]:
         """:meth:`estimates` module by module through the estimators' lazy properties: the
@@ -609,6 +693,7 @@ class MonitoringCore:
                 d["frozen"] = frozen
                 d["reason"] = reason
                 out.append(e)
+        self._judge_online(out)
         return out
 
     def combination_weights(self) -> dict[tuple[str, str, str], tuple[np.ndarray, tuple[str, ...]]]:
@@ -699,11 +784,11 @@ def _resolvability(functionals: np.ndarray, projector: np.ndarray, slots: np.nda
     frequencies that dominate a displacement. A velocity row weighs the band's higher
     frequencies, where that motion is small (in the simulator the paper layout's Csy reads
     within 3 % while its Ksy reads -48...-131 %), so it stays resolvable."""
-    rows = [(np.eye(len(slots))[j], int(slots[j])) for j in range(len(slots))]
-    rows += [(c.weights, int(slots[c.members[0]])) for c in ident.combinations]
+    rows = [(functionals[j], int(slots[j])) for j in range(len(slots))]  # a parameter's row is its column's functional
+    rows += [(c.weights @ functionals, int(slots[c.members[0]])) for c in ident.combinations]
     out = []
-    for w, slot in rows:
-        missing = unobserved_dofs(w @ functionals, projector, dof_names) if slot == 0 else ()
+    for row, slot in rows:
+        missing = unobserved_dofs(row, projector, dof_names) if slot == 0 else ()
         out.append((False, f"deflection needs {', '.join(missing)}, which no sensor of the layout observes")
                    if missing else (True, None))
     return tuple(out)
