@@ -606,3 +606,48 @@ def known_correct(theta, cov, kt, kf, G, with_cov):
             for r in range(n):
                 for q in range(n):
                     cov[mo + r * n + q] += var_c * (G[t, r] * G[t, q])
+
+
+@njit(cache=True)
+def online_row_stats(Ju, prior_diag, P, theta, U, kappa, vif):
+    """:func:`~locomon_edge.identifiability.row_statistics` of one module in one call, with J
+    given by its upper triangle ``Ju`` (the RLS keeps only that one current) and the prior's part
+    of J by its diagonal: per row u of U (into kappa, vif)
+
+        E = max(theta^T J theta - theta^T diag(prior_diag) theta, 0)
+        kappa = sqrt(max(u^T P u, 0) E),   VIF = max(u^T P u, 0) max(u^T J u, 0) / (u^T u)^2
+
+    (VIF inf for u = 0); sums in index order, zero weights skipped."""
+    n = theta.shape[0]
+    e = 0.0
+    prior = 0.0
+    for i in range(n):
+        s = 0.0
+        for k in range(n):
+            s += (Ju[i, k] if k >= i else Ju[k, i]) * theta[k]
+        e += theta[i] * s
+        prior += (theta[i] * prior_diag[i]) * theta[i]
+    energy = max(e - prior, 0.0)
+    for r in range(U.shape[0]):
+        upu = 0.0
+        uju = 0.0
+        uu = 0.0
+        for i in range(n):
+            ui = U[r, i]
+            if ui == 0.0:
+                continue
+            uu += ui * ui
+            ap = 0.0
+            aj = 0.0
+            for k in range(n):
+                uk = U[r, k]
+                if uk == 0.0:
+                    continue
+                ap += P[i, k] * uk
+                aj += (Ju[i, k] if k >= i else Ju[k, i]) * uk
+            upu += ui * ap
+            uju += ui * aj
+        upu = max(upu, 0.0)
+        uju = max(uju, 0.0)
+        kappa[r] = math.sqrt(upu * energy)
+        vif[r] = upu * uju / (uu * uu) if uu > 0.0 else math.inf

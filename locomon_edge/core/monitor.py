@@ -43,7 +43,7 @@ from ..dsp import MotionChain
 from ..estimation.rls import RecursiveLeastSquares, packed_layout
 from ..estimation.tracking import TrackingRLS
 from ..estimation.rls_kernels import PRIOR_W as RLS_PRIOR_W
-from ..identifiability import (analyse_module, best_partner, describe_combination, posterior_correlation, row_statistics,
+from ..identifiability import (analyse_module, best_partner, describe_combination, posterior_correlation,
                                single_parameter, unobserved_dofs, well_determined_combination)
 from ..kinematics import DofIndex, Kinematics, MotionFrontEnd, bandpass_sos
 from ..plausibility import FramePlausibility
@@ -593,14 +593,15 @@ class MonitoringCore:
                     e.__dict__["settled"] = False if m.rls.n_updates == 0 else e.settled
                 continue
             U, denom, single = self._row_weights(m)
-            J = np.triu(m.rls.J)
-            J = J + np.triu(J, 1).T
             P = m.rls.P
-            kappa, vif = row_statistics(J, m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info, P, m.rls.theta, U)
-            flag = (kappa > es.max_error_gain) | (vif > es.max_variance_inflation)
-            corr = posterior_correlation(P) if flag.any() else None
+            kappa, vif = np.empty(U.shape[0]), np.empty(U.shape[0])
+            ck.online_row_stats(m.rls.J, m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info, P, m.rls.theta, U, kappa, vif)
+            flag_arr = (kappa > es.max_error_gain) | (vif > es.max_variance_inflation)
+            corr = posterior_correlation(P) if flag_arr.any() else None
             partner = best_partner(corr) if corr is not None else None
-            std_lim = es.settled_std_relative * denom
+            # plain Python values in the row loop (numpy scalars cost several times more per use)
+            flag = flag_arr.tolist()
+            std_lim = (es.settled_std_relative * denom).tolist()
             for r, e in enumerate(rows):
                 d = e.__dict__
                 if flag[r] and d["identifiable"] and d["resolvable"]:

@@ -193,3 +193,29 @@ def test_the_one_sided_lateral_module_names_the_failed_damper(raw):
     assert front.resolvable and rear.resolvable and front.settled and rear.settled
     pair = est[("A", "lateral", "Csy")]
     assert pair.estimate == pytest.approx(0.5 * pair.reference, rel=0.03)
+
+
+def test_online_row_stats_kernel_equals_the_numpy_statistics():
+    """The core's one-call kernel gives identifiability.row_statistics's kappa and VIF (J from
+    its upper triangle only: the lower one is stale in the RLS state)."""
+    from locomon_edge.core.fused_kernel import online_row_stats
+    from locomon_edge.identifiability import row_statistics
+
+    rng = np.random.default_rng(4)
+    n = 7
+    X = rng.normal(size=(300, n))
+    X[:, 3] = X[:, 2] + 1e-3 * rng.normal(size=300)  # a near-dependent pair
+    J = X.T @ X
+    prior = np.full(n, 0.5)
+    J_full = J + np.diag(prior)
+    P = np.linalg.inv(J_full)
+    theta = rng.normal(size=n)
+    U = np.vstack([np.eye(n), [[0.5, 0.5, 0, 0, 0, 0, 0]], np.zeros((1, n))])
+    Ju = np.triu(J_full) + np.tril(rng.normal(size=(n, n)), -1)  # garbage below the diagonal
+    kappa, vif = np.empty(len(U)), np.empty(len(U))
+    online_row_stats(Ju, prior, P, theta, U, kappa, vif)
+    k_ref, v_ref = row_statistics(J_full, prior, P, theta, U)
+    assert np.allclose(kappa, k_ref, rtol=1e-10, atol=0)
+    assert np.allclose(vif[:-1], v_ref[:-1], rtol=1e-10, atol=0)
+    assert np.isinf(vif[-1]) and kappa[-1] == 0.0
+    assert vif[2] > 100 and vif[0] < 10  # the pair is what stands out
