@@ -162,6 +162,7 @@ class ModuleSpec:
     output_axle_slot: int = 0  # 0: a per-bogie body (the frame)
     about: str = "cg"  # "cg" | "axle"
     bearing_compliance: bool = False  # see :func:`bearing_compliance_terms` (``about: axle`` only)
+    known_from_other_modules: bool = True  # see :func:`complete_known_terms`
 
     @property
     def inertia_index(self) -> int | None:
@@ -566,18 +567,22 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
                 except KeyError as e:
                     ks.error("positions", f"no such element {e.args[0]} (kind {kt.kind!r}, positions {list(kt.positions)})")
             known.append(kt)
+        from_others = ms.bool("known_from_other_modules", True)
         compliance = ms.bool("bearing_compliance", about == "axle")
         if compliance is True and about != "axle":
             ms.error("bearing_compliance", f"needs output.about: axle (a motor's moment balance) (got {compliance!r})")
             compliance = False
         ms.reject_unknown()
-        spec_full = ModuleSpec(mname, dof, tuple(params), enabled, tuple(known), body, slot, about, bool(compliance))
+        spec_full = ModuleSpec(mname, dof, tuple(params), enabled, tuple(known), body, slot, about, bool(compliance),
+                               bool(from_others))
         if spec_full.bearing_compliance and params and all(p.kind and p.positions for p in params):
             try:
                 bearing_compliance_terms(vehicle, bogie, spec_full)
             except (ValueError, KeyError) as e:
                 ms.error("bearing_compliance", f"{e} (got {compliance!r})")
         modules.append(spec_full)
+    if not sec.problems:
+        modules = complete_known_terms(vehicle, bogie, modules)
     names = {m.name: m for m in modules}
     for mi, m in enumerate(modules):
         for ki, kt in enumerate(m.known):
@@ -590,6 +595,65 @@ def parse_modules(sec: Section, vehicle: Vehicle) -> ModulesSettings:
             elif src_mod == m.name:
                 sec.problems.add(sec.key(f"{m.name}.known[{ki}].value"), f"must come from another module (got {kt.value!r})")
     return ModulesSettings(geometry, tuple(modules))
+
+
+def complete_known_terms(vehicle: Vehicle, bogie: str, modules: list[ModuleSpec]) -> list[ModuleSpec]:
+    """Every module with every force on its output DOF that another module estimates.
+
+    A module's equation is its output body's balance, so it must hold every force on that DOF. An
+    element the paper gives to another module still acts on this one when it is inclined or offset:
+    a lateral damper running up from the frame to a higher carbody point, or a yaw damper between
+    bodies at different heights, pushes the frame vertically by u_z c v (u_z the axis' vertical
+    component); left out, that force is absorbed by the columns it correlates with, and a vertical
+    module then reads its left and right Kpz apart (on loco-0002, ground-truth-driven: Kpz -15 ...
+    +17 %). So for each monitored element component (g_e != 0 on the output DOF, eq. (1)) that no
+    parameter or ``known:`` term of the module covers and whose coefficient a parameter of another
+    enabled module estimates, a known term ``<parameter>_from_<module>`` with ``value:
+    <module>.<parameter>`` is added (Y' = Y - theta X_known). Unmonitored elements (traction rods,
+    motor bearings) are not added: their coefficients are only references, and their deflections
+    rest on longitudinal motions no layout observes. Skipped for a module with
+    ``known_from_other_modules: false`` or with bearing compliance (which takes no known terms), for
+    sources that are disabled or take a known term from this module (no cycle). A vehicle whose
+    elements act only along their module's DOF (loco-0001) gets none."""
+    enabled = [m for m in modules if m.enabled]
+    out = []
+    for m in modules:
+        if not m.known_from_other_modules or m.bearing_compliance:
+            out.append(m)
+            continue
+        covered: set[tuple[str, int, str]] = set()
+        for p in tuple(m.parameters) + tuple(k.as_parameter() for k in m.known):
+            for e in parameter_elements(vehicle, bogie, p):
+                covered.add((e.id, element_component(e, p.direction), p.motion))
+        added: list[KnownTerm] = []
+        for e in vehicle.elements:
+            if e.bogie != bogie or not e.monitored:
+                continue
+            for j, u in enumerate(e.directions):
+                try:
+                    g = module_lever(vehicle, bogie, m, e, u)
+                except ValueError:
+                    break  # does not act on this module's output body
+                if abs(g) < 1e-9:
+                    continue
+                for motion, vals in (("displacement", e.stiffness_n_per_m), ("velocity", e.damping_n_s_per_m)):
+                    if not vals[j] > 0 or (e.id, j, motion) in covered:
+                        continue
+                    for src in enabled:
+                        if src.name == m.name or any(k.value.split(".")[0] == m.name for k in src.known):
+                            continue
+                        p = next((p for p in src.parameters if p.kind == e.kind and p.motion == motion
+                                  and element_component(e, p.direction) == j
+                                  and e in parameter_elements(vehicle, bogie, p)), None)
+                        if p is None:
+                            continue
+                        added.append(KnownTerm(f"{p.name}_from_{src.name}", p.kind, p.positions, motion, p.direction,
+                                               f"{src.name}.{p.name}"))
+                        for e2 in parameter_elements(vehicle, bogie, p):
+                            covered.add((e2.id, element_component(e2, p.direction), motion))
+                        break
+        out.append(replace(m, known=tuple(m.known) + tuple(added)) if added else m)
+    return out
 
 
 def _check_parameter(ps: Section, vehicle: Vehicle, bogie: str, module: ModuleSpec,
@@ -609,8 +673,12 @@ def _check_parameter(ps: Section, vehicle: Vehicle, bogie: str, module: ModuleSp
             ps.error("kind", f"{spec.kind} does not act on the module's {module.output_body} (got {spec.kind!r})")
             return None
         want = {"x": 0, "y": 1, "z": 2}[spec.direction]
-        if e.type == "axial" and abs(u[want]) < 0.999:
-            ps.error("direction", f"{e.id} acts along {tuple(round(c, 3) for c in u)}, not {spec.direction} (got {spec.direction!r})")
+        # An inclined axial element (a lateral or yaw damper between bodies at different heights) is
+        # its axial k or c: the column g_e m_e already carries u . dof, so `direction` only names the
+        # axis it mainly acts along (its largest component).
+        if e.type == "axial" and abs(u[want]) < max(abs(c) for c in u) - 1e-12:
+            ps.error("direction", f"{e.id} acts along {tuple(round(c, 3) for c in u)}, mainly not along "
+                                  f"{spec.direction} (got {spec.direction!r})")
             return None
         vals = e.stiffness_n_per_m if spec.motion == "displacement" else e.damping_n_s_per_m
         if not vals:

@@ -1,7 +1,7 @@
 """Acceptance table of the estimation core, generated, not typed.
 
     python tools/accuracy_table.py [--work DIR] [--duration-s S] [--reuse] [--page PAGE.md | --no-page] [--json OUT.json]
-                                   [--systematic-draws K]
+                                   [--systematic-draws K] [--vehicle loco-0001|loco-0002]
 
 Simulates (with the default sensor errors on) `fault-free` (track seeds 1 and 2) and
 `paper-fault-case` (plus, as one-line quasi-static checks, `curve-left-r600` and
@@ -19,6 +19,11 @@ Acceptance bounds: |error_pct| <= 3 for the strong-signal parameters (Kpx, end-a
 Kpy, Csy, Kmz, Cmz, Ksz mean), <= 5 for Kpz, Cpz and the yaw damper Csx, <= 10 for the weak-signal
 ones (middle-axle Kpy, Ksy); on `paper-fault-case` the bound applies to (sensor-driven -
 ground-truth-driven) estimate error.
+
+``--vehicle`` picks the vehicle (``VEHICLES``: its config and its scenario directory); the default,
+loco-0001, is the shipped config/locomon.yaml and writes accuracy.md / accuracy.json; another vehicle
+writes its own page and JSON beside them (accuracy-<vehicle>.md / .json) and uses its own work
+directory, so the two vehicles' tables stand side by side.
 """
 
 from __future__ import annotations
@@ -50,6 +55,16 @@ EXTRA_CASES = [
 ]
 
 
+# vehicle -> (config, scenario directory, results page stem); main() sets CONFIG_PATH and SCENARIOS
+VEHICLES = {
+    "loco-0001": (ROOT / "config" / "locomon.yaml", ROOT / "config" / "scenarios", "accuracy"),
+    "loco-0002": (ROOT / "config" / "vehicles" / "loco-0002.yaml", ROOT / "config" / "scenarios" / "loco-0002",
+                  "accuracy-loco-0002"),
+}
+CONFIG_PATH: Path | None = None  # None: the bundled default config
+SCENARIOS = ROOT / "config" / "scenarios"
+
+
 def bound_of(module: str, name: str) -> float | None:
     """Acceptance bound in % of nominal, None if the issue sets none."""
     if name in ("Kpx1", "Kpx2", "Kpx3", "Kpy1", "Kpy3", "Csy", "Kmz1", "Kmz2", "Kmz3", "Cmz1", "Cmz2", "Cmz3", "Ksz_mean"):
@@ -72,7 +87,7 @@ def simulate(case_dir: Path, scenario: str, overrides: dict, duration_s: float |
     if duration_s:
         ov["duration_s"] = duration_s
     t0 = time.perf_counter()
-    scn = load_scenario(ROOT / "config" / "scenarios" / scenario, ov)
+    scn = load_scenario(SCENARIOS / scenario, ov)
     res = run_sim(scn, progress=False)
     write_outputs(res, case_dir, progress=False)
     return time.perf_counter() - t0
@@ -104,7 +119,7 @@ def config_for(layout: str, commissioning: Path | None, extra: dict | None = Non
     ov = dict(extra or {}, **{"sensors.layout": layout})
     if commissioning is not None:
         ov["commissioning.file"] = str(commissioning.resolve())
-    return load_config(None, ov)
+    return load_config(CONFIG_PATH, ov)
 
 
 def perturbed_records(record: Path, draws: int, seed: int = 99) -> list[Path]:
@@ -394,21 +409,45 @@ def motor_link_lines(results: dict, summary: dict) -> list[str]:
     return lines
 
 
+def machine_and_load() -> str:
+    """One line: the CPU, the cores, Python and the 1-min load average as the tables were written."""
+    import os
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"machine {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+            f"1-min load {load:.2f} at the end, generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+
+
 def write_page(table: str, page: Path) -> None:
     """The tables between the accuracy-table markers of the results page."""
     replace_between(page, BEGIN, END, table)
 
 
-def main(work: Path, duration_s: float | None, reuse: bool, page: Path | None, json_out: Path, draws: int = 0) -> int:
+def main(work: Path, duration_s: float | None, reuse: bool, page: Path | None, json_out: Path, draws: int = 0,
+         vehicle: str = "loco-0001") -> int:
+    global CONFIG_PATH, SCENARIOS
+    cfg_path, SCENARIOS, _ = VEHICLES[vehicle]
+    CONFIG_PATH = None if vehicle == "loco-0001" else cfg_path
     t0 = time.perf_counter()
     results = run(work, duration_s, reuse, draws)
     table, summary = summarise(results)
     summary["timing_s"] = results["timing_s"]
+    summary["vehicle"] = vehicle
+    summary["machine"] = machine_and_load()
     summary["total_s"] = time.perf_counter() - t0
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(summary, indent=1))
     if page:
-        write_page(table, page)
+        write_page(f"Vehicle {vehicle}; {summary['machine']}.\n\n" + table, page)
     print(table)
     print(f"-> {json_out} ({summary['total_s']:.0f} s)")
     return 0
@@ -416,13 +455,20 @@ def main(work: Path, duration_s: float | None, reuse: bool, page: Path | None, j
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", type=Path, default=Path("/tmp/locomon_accuracy"))
+    ap.add_argument("--vehicle", choices=sorted(VEHICLES), default="loco-0001",
+                    help="the vehicle: its config, scenarios, work directory and results page (default loco-0001)")
+    ap.add_argument("--work", type=Path, default=None, help="default /tmp/locomon_accuracy[_<vehicle>]")
     ap.add_argument("--duration-s", type=float, default=None, help="shorten the runs (default: the scenarios' 3000 m)")
     ap.add_argument("--reuse", action="store_true", help="reuse simulated runs found in --work")
-    ap.add_argument("--page", type=Path, default=RESULTS_DIR / "accuracy.md", help="results page to write the tables into")
+    ap.add_argument("--page", type=Path, default=None, help="results page to write the tables into "
+                    "(default docs/results/accuracy.md, accuracy-<vehicle>.md for another vehicle)")
     ap.add_argument("--no-page", "--no-readme", dest="no_page", action="store_true", help="write only the JSON")
-    ap.add_argument("--json", type=Path, default=RESULTS_DIR / "accuracy.json")
+    ap.add_argument("--json", type=Path, default=None, help="default docs/results/accuracy[-<vehicle>].json")
     ap.add_argument("--systematic-draws", type=int, default=6, metavar="K",
                     help="commissioning records redrawn within their tolerance per run for the systematic std (0: off)")
     a = ap.parse_args()
-    sys.exit(main(a.work, a.duration_s, a.reuse, None if a.no_page else a.page, a.json, a.systematic_draws))
+    stem = VEHICLES[a.vehicle][2]
+    work = a.work or Path("/tmp/locomon_accuracy" + ("" if a.vehicle == "loco-0001" else f"_{a.vehicle}"))
+    page = a.page or RESULTS_DIR / f"{stem}.md"
+    sys.exit(main(work, a.duration_s, a.reuse, None if a.no_page else page, a.json or RESULTS_DIR / f"{stem}.json",
+                  a.systematic_draws, a.vehicle))
