@@ -310,3 +310,75 @@ def test_an_asymmetric_geometry_symbol_is_an_error_only_where_a_scale_uses_it(ra
     with pytest.raises(ConfigError) as info:
         parse(data)
     assert "'dq' has no single value" in str(info.value) and "not symmetric" in str(info.value)
+
+
+# --- the second vehicle (config/vehicles/loco-0002.yaml): inclined dampers between frame and carbody
+
+SECOND = DEFAULT_CONFIG.parent / "vehicles" / "loco-0002.yaml"
+
+
+def _uncovered_forces(cfg, module):
+    """(element id, component, motion) of monitored elements that push on the module's output DOF
+    (lever g_e != 0) and that neither a parameter column nor a known term of the module holds."""
+    from locomon_edge.modules import element_component, module_lever, parameter_elements
+
+    v, bogie = cfg.vehicle, cfg.vehicle.bogies[0].name
+    held = set()
+    for p in tuple(module.parameters) + tuple(k.as_parameter() for k in module.known):
+        for e in parameter_elements(v, bogie, p):
+            held.add((e.id, element_component(e, p.direction), p.motion))
+    missing = []
+    for e in v.elements:
+        if e.bogie != bogie or not e.monitored:
+            continue
+        for j, u in enumerate(e.directions):
+            try:
+                g = module_lever(v, bogie, module, e, u)
+            except ValueError:
+                break
+            for motion, vals in (("displacement", e.stiffness_n_per_m), ("velocity", e.damping_n_s_per_m)):
+                if abs(g) > 1e-9 and vals[j] > 0 and (e.id, j, motion) not in held:
+                    missing.append((e.id, "xyz"[j], motion))
+    return missing
+
+
+def test_every_monitored_force_on_a_frame_module_dof_is_in_its_equation_on_the_second_vehicle():
+    # loco-0002's lateral dampers rise 20 deg and its yaw dampers 10 deg from frame to carbody: their
+    # vertical force on the frame was missing from the vertical module, whose left and right Kpz then
+    # read apart (ground-truth-driven Kpz -15 ... +17 %)
+    cfg = load_config_file(SECOND)
+    mods = {m.name: m for m in cfg.modules.modules}
+    for name in ("vertical", "lateral", "yaw"):
+        assert _uncovered_forces(cfg, mods[name]) == [], name
+    vertical = {k.name: k.value for k in mods["vertical"].known}
+    assert vertical == {"Csy_from_lateral": "lateral.Csy", "Csx_from_yaw": "yaw.Csx"}
+    # the middle axle sits 2 cm off the frame cg in x: its lateral bushings' yaw moment, Kpy2 from lateral
+    assert {k.name: k.value for k in mods["yaw"].known}["Kpy2_from_lateral"] == "lateral.Kpy2"
+
+
+def test_the_shipped_vehicle_gets_no_added_known_term_and_the_switch_turns_them_off(raw):
+    cfg = parse(copy.deepcopy(raw))
+    assert {m.name: [k.name for k in m.known] for m in cfg.modules.modules if m.known} == {"yaw": ["Csy_yaw_moment"]}
+    data = load_yaml(SECOND)
+    data["modules"]["vertical"]["known_from_other_modules"] = False
+    off = {m.name: m for m in parse_config(data, SECOND).modules.modules}
+    assert off["vertical"].known == ()
+    assert ("A.secondary_lateral_damper.F", "x", "velocity") in _uncovered_forces(parse_config(data, SECOND), off["vertical"])
+
+
+def test_an_inclined_damper_is_its_axial_damping_and_names_its_main_axis():
+    from locomon_edge.modules import column_factor
+
+    cfg = load_config_file(SECOND)
+    mods = {m.name: m for m in cfg.modules.modules}
+    csy = next(p for p in mods["lateral"].parameters if p.name == "Csy")
+    scale, _ = column_factor(cfg.vehicle, "A", mods["lateral"], csy)
+    assert scale == pytest.approx(2 * 0.76 / np.hypot(0.76, 0.28))  # two dampers, u_y of the 20 deg axis
+    data = load_yaml(SECOND)
+    data["modules"]["lateral"]["parameters"][4]["direction"] = "z"  # it acts mainly along y
+    with pytest.raises(ConfigError, match=r"modules\.lateral\.parameters\[4\]\.direction"):
+        parse_config(data, SECOND)
+
+
+def load_config_file(path):
+    return parse_config(load_yaml(path), path)
