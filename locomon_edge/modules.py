@@ -609,12 +609,14 @@ def complete_known_terms(vehicle: Vehicle, bogie: str, modules: list[ModuleSpec]
     +17 %). So for each monitored element component (g_e != 0 on the output DOF, eq. (1)) that no
     parameter or ``known:`` term of the module covers and whose coefficient a parameter of another
     enabled module estimates, a known term ``<parameter>_from_<module>`` with ``value:
-    <module>.<parameter>`` is added (Y' = Y - theta X_known). Unmonitored elements (traction rods,
-    motor bearings) are not added: their coefficients are only references, and their deflections
-    rest on longitudinal motions no layout observes. Skipped for a module with
-    ``known_from_other_modules: false`` or with bearing compliance (which takes no known terms), for
-    sources that are disabled or take a known term from this module (no cycle). A vehicle whose
-    elements act only along their module's DOF (loco-0001) gets none."""
+    <module>.<parameter>`` is added (Y' = Y - theta X_known). Unmonitored elements (an inclined
+    traction rod) are not added: their coefficient would be a reference value and their deflection is
+    mostly the carbody's and the frame's longitudinal motion, which the layouts do not observe (taken
+    as 0, such a term made loco-0002's Kpz worse, docs/vehicle.md); a config may still list one under
+    ``known:`` with ``value: reference``. Skipped for a module with ``known_from_other_modules: false``
+    or with bearing compliance (which takes no known terms), for sources that are disabled or take a
+    known term from this module (no cycle). A vehicle whose elements act only along their module's
+    DOF (loco-0001) gets none."""
     enabled = [m for m in modules if m.enabled]
     out = []
     for m in modules:

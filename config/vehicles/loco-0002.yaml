@@ -9,8 +9,8 @@ vehicle:
   id: loco-0002
   description: >-
     110 t Co-Co electric locomotive (this project's second vehicle, unlike loco-0001 on every point:
-    longer pivot spacing, smaller wheels, an uneven axle spacing, lighter bodies, carbody and frame
-    cg off the centre line, motors and their nose links 0.15 m left of it, lateral and yaw dampers
+    longer pivot spacing, smaller wheels, an uneven axle spacing, lighter bodies, carbody cg off the
+    centre line and off the vehicle's middle, motors and their nose links 0.15 m left of it, lateral and yaw dampers
     and traction rods inclined between frame and carbody)
   gauge_m: 1.435
   wheel_radius_m: 0.50
@@ -26,7 +26,7 @@ vehicle:
       inertia_kg_m2: {roll: 1.0e5, pitch: 2.0e6, yaw: 1.9e6}
     bogie_frame:
       mass_kg: 7000
-      cg_m: [0.08, -0.03, 0.72]
+      cg_m: [0.08, 0.0, 0.72]           # on the centre line: see docs/vehicle.md (a second vehicle) for why
       inertia_kg_m2: {roll: 5000, pitch: 16000, yaw: 21000}
     wheelset:
       mass_kg: 2200
@@ -329,9 +329,15 @@ estimator:
     min_change_relative: 0.1            # ignore changes below 10 % of the reference
 
 # The same modules as loco-0001 without any scale, sign or geometry key: every column's factor is
-# computed from this vehicle's element positions (modules.py, column_factor).
+# computed from this vehicle's element positions (modules.py, column_factor). Unlike loco-0001's,
+# the vertical module does not estimate the nose links: in the frame's one bounce equation their three
+# columns are nearly dependent (single Cmz read -64 ... +130 % on true motions), so it takes Kmz and
+# Cmz from the per-motor modules, which resolve them. Every force on a module's DOF that it does not
+# estimate and another module does (the inclined dampers' vertical forces, the links) is added as a
+# known term (modules.complete_known_terms, docs/estimation.md). The inclined traction rod is not
+# monitored: its vertical force stays outside the vertical module (docs/vehicle.md).
 modules:
-  vertical:
+  vertical:                             # the nose links' Kmz/Cmz come from their own modules (known terms)
     output: {body: bogie_frame, dof: z}
     parameters:
       - {name: Kpz1, quantity: primary_vertical_stiffness, kind: primary_spring, positions: [1L], motion: displacement, direction: z}
@@ -350,12 +356,6 @@ modules:
       - {name: Ksz2, quantity: secondary_vertical_stiffness, kind: secondary_spring, positions: [FR], motion: displacement, direction: z}
       - {name: Ksz3, quantity: secondary_vertical_stiffness, kind: secondary_spring, positions: [RL], motion: displacement, direction: z}
       - {name: Ksz4, quantity: secondary_vertical_stiffness, kind: secondary_spring, positions: [RR], motion: displacement, direction: z}
-      - {name: Kmz1, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['1'], motion: displacement, direction: z}
-      - {name: Kmz2, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['2'], motion: displacement, direction: z}
-      - {name: Kmz3, quantity: motor_link_vertical_stiffness, kind: motor_link, positions: ['3'], motion: displacement, direction: z}
-      - {name: Cmz1, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['1'], motion: velocity, direction: z}
-      - {name: Cmz2, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['2'], motion: velocity, direction: z}
-      - {name: Cmz3, quantity: motor_link_vertical_damping, kind: motor_link, positions: ['3'], motion: velocity, direction: z}
   lateral:
     output: {body: bogie_frame, dof: y}
     parameters:

@@ -345,15 +345,18 @@ def _uncovered_forces(cfg, module):
 def test_every_monitored_force_on_a_frame_module_dof_is_in_its_equation_on_the_second_vehicle():
     # loco-0002's lateral dampers rise 20 deg and its yaw dampers 10 deg from frame to carbody: their
     # vertical force on the frame was missing from the vertical module, whose left and right Kpz then
-    # read apart (ground-truth-driven Kpz -15 ... +17 %)
+    # read apart (ground-truth-driven Kpz -15 ... +17 %); the nose links come from their own modules
     cfg = load_config_file(SECOND)
     mods = {m.name: m for m in cfg.modules.modules}
     for name in ("vertical", "lateral", "yaw"):
         assert _uncovered_forces(cfg, mods[name]) == [], name
     vertical = {k.name: k.value for k in mods["vertical"].known}
-    assert vertical == {"Csy_from_lateral": "lateral.Csy", "Csx_from_yaw": "yaw.Csx"}
+    assert vertical == {"Csy_from_lateral": "lateral.Csy", "Csx_from_yaw": "yaw.Csx",
+                        **{f"{q}{i}_from_motor_link_{i}": f"motor_link_{i}.{q}{i}" for i in (1, 2, 3) for q in ("Kmz", "Cmz")}}
+    yaw = {k.name: k.value for k in mods["yaw"].known}
     # the middle axle sits 2 cm off the frame cg in x: its lateral bushings' yaw moment, Kpy2 from lateral
-    assert {k.name: k.value for k in mods["yaw"].known}["Kpy2_from_lateral"] == "lateral.Kpy2"
+    assert yaw == {"Csy_yaw_moment": "lateral.Csy", "Kpy2_from_lateral": "lateral.Kpy2"}
+    assert mods["lateral"].known == ()
 
 
 def test_the_shipped_vehicle_gets_no_added_known_term_and_the_switch_turns_them_off(raw):
