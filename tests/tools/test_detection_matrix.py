@@ -79,6 +79,14 @@ def test_the_saved_matrix_renders_into_its_results_page():
     assert block == dm.markdown(saved)
 
 
+def test_the_second_vehicles_matrix_renders_into_its_own_page():
+    results = dm.RESULTS_DIR
+    saved = json.loads((results / "detection_matrix-loco-0002.json").read_text(encoding="utf-8"))
+    page = (results / "detection-matrix-loco-0002.md").read_text(encoding="utf-8")
+    block = page[page.index(dm.BEGIN) + len(dm.BEGIN):page.index(dm.END)].strip("\n")
+    assert saved["vehicle"] == "loco-0002" and block == dm.markdown(saved)
+
+
 @pytest.mark.slow
 def test_commissioning_self_test_on_a_simulated_run(cfg):
     from locomon_edge.diagnosis import self_test
