@@ -91,16 +91,28 @@ class Child:
     def __init__(self, role: str, argv: list[str], log: Path):
         self.role, self.argv, self.log = role, argv, log
         self.last_usage: dict | None = None
+        self._before = {"cpu_s": 0.0, "peak_rss_mb": 0.0}  # earlier incarnations (killed and started again)
+        self.restarts = 0
         self.start()
 
     def start(self):
         self._fh = open(self.log, "ab")
         self.p = subprocess.Popen(self.argv, stdout=self._fh, stderr=subprocess.STDOUT)
 
+    def restart(self, argv: list[str] | None = None) -> None:
+        """Start again (after a stop or a kill); CPU and peak RSS carry over from the last one."""
+        if self.last_usage:
+            self._before = {"cpu_s": self.last_usage["cpu_s"], "peak_rss_mb": self.last_usage["peak_rss_mb"]}
+        self.argv = argv or self.argv
+        self.restarts += 1
+        self.start()
+
     def usage(self) -> dict | None:
         got = proc_usage(self.p.pid)
         if got is not None:
-            self.last_usage = got
+            b = self._before
+            self.last_usage = {"cpu_s": round(b["cpu_s"] + got["cpu_s"], 2), "rss_mb": got["rss_mb"],
+                               "peak_rss_mb": max(b["peak_rss_mb"], got["peak_rss_mb"])}
         return self.last_usage
 
     def stop(self, sig=signal.SIGTERM, timeout_s: float = 30.0) -> None:
@@ -148,6 +160,62 @@ class Emulator(Child):
         return got
 
 
+class PgServer:
+    """The tool's own PostgreSQL (tools/pgtemp.py: a throwaway server on a Unix socket) and the
+    usage of all its processes: CPU is the sum over the postmaster and its children (the backends
+    of the collectors' pools; the tool's own short reader connections come and go and are not
+    counted once they have exited), memory the sum of their proportional set sizes (``Pss`` of
+    /proc/PID/smaps_rollup: shared buffers counted once, not once per backend), its peak the
+    largest sum seen (sampled every second)."""
+
+    def __init__(self):
+        from pgtemp import TempPostgres
+
+        self.server = TempPostgres().start()
+        self.url = self.server.new_database("fleet")
+        self.pid = int((self.server.data / "postmaster.pid").read_text().split()[0])
+        self.peak_mb = 0.0
+        self._gone_cpu: dict[int, float] = {}
+
+    def pids(self) -> list[int]:
+        out = [self.pid]
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == self.pid:
+                        out.append(int(d.name))
+                except (OSError, ValueError, IndexError):
+                    pass
+        return out
+
+    def usage(self) -> dict | None:
+        cpu = pss = 0.0
+        seen = {}
+        for pid in self.pids():
+            u = proc_usage(pid)
+            if u is None:
+                continue
+            seen[pid] = u["cpu_s"]
+            try:
+                for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                    if line.startswith("Pss:"):
+                        pss += int(line.split()[1]) / 1024
+                        break
+            except OSError:
+                pss += u["rss_mb"]
+        # a backend that exited keeps its last CPU seconds in the total (the figures never go back)
+        for pid, c in self._gone_cpu.items():
+            if pid not in seen:
+                cpu += c
+        self._gone_cpu.update(seen)
+        cpu += sum(seen.values())
+        self.peak_mb = max(self.peak_mb, pss)
+        return {"cpu_s": round(cpu, 2), "rss_mb": round(pss, 1), "peak_rss_mb": round(self.peak_mb, 1)}
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
 def call_all(emus: list[Emulator], cmd: str, wait_s: float, per: list[dict] | None = None, **kw) -> list[dict]:
     """The same command to every emulator at once (or ``per[i]`` extra arguments), then every reply."""
     for i, e in enumerate(emus):
@@ -167,7 +235,9 @@ class Fleet:
         self.db = FleetDB(db_url)
         self.routers: list[Child] = []
         self.ports: list[int] = []
-        self.collector: Child | None = None
+        self.collector: Child | None = None  # the first collector (its status lines are the ones tailed)
+        self.collectors: list[Child] = []
+        self.pg = None  # a PgServer when the tool runs its own PostgreSQL
         self.emus: list[Emulator] = []
         self.tail: StatusTail | None = None
         self.names: list[str] = []
@@ -180,19 +250,26 @@ class Fleet:
             argv += ["--connect", tcp(self.ports[j])]
         return argv
 
+    def collector_argv(self, c: int, role: str, collector_id: str | None = None) -> list[str]:
+        a = self.args
+        return [PY, "-m", "locomon_edge.cli", "depot", "collect", "--config", a.config,
+                "--connect", tcp(self.ports[self.collector_router]), "--db", self.db_url, "--poll-s", str(a.poll_s),
+                "--stale-s", str(a.stale_s), "--status-s", "2", "--stats-json", str(self.tmp / f"{role}.json"),
+                "--lease-s", str(a.lease_s), "--collector-id", collector_id or role, *shlex.split(a.collector_args)]
+
     def start(self) -> dict:
         a = self.args
         n_r = max(1, a.routers)
         self.ports = [free_port() for _ in range(n_r)]
         for i in range(n_r):
             self.routers.append(Child(f"router-{i}", self.router_argv(i), self.tmp / f"router-{i}.log"))
-        col_router = n_r - 1
+        col_router = self.collector_router = n_r - 1
         vehicle_routers = list(range(n_r - 1)) if n_r > 1 else [0]
-        self.collector = Child("collector", [
-            PY, "-m", "locomon_edge.cli", "depot", "collect", "--config", a.config, "--connect", tcp(self.ports[col_router]),
-            "--db", self.db_url, "--poll-s", str(a.poll_s), "--stale-s", str(a.stale_s), "--status-s", "2",
-            "--stats-json", str(self.tmp / "collector.json"), *shlex.split(a.collector_args)],
-            self.tmp / "collector.log")
+        n_c = max(1, a.collectors)
+        for c in range(n_c):
+            role = "collector" if n_c == 1 else f"collector-{c}"
+            self.collectors.append(Child(role, self.collector_argv(c, role), self.tmp / f"{role}.log"))
+        self.collector = self.collectors[0]
         self.tail = StatusTail(self.collector.log).start()
         template = estimate_template(self.cfg)
         (self.tmp / "template.json").write_text(json.dumps(template))
@@ -204,12 +281,14 @@ class Fleet:
             self.emus.append(Emulator(f"emulator-{k}", [
                 PY, "-m", "fleet.emulator", "--first", str(first), "--count", str(count),
                 "--connect", tcp(self.ports[r]), "--template", str(self.tmp / "template.json"), "--prefix", self.prefix,
-                "--page-size", str(self.page), "--config-hash", self.cfg.config_hash], self.tmp / f"emulator-{k}.log"))
+                "--page-size", str(self.page), "--config-hash", self.cfg.config_hash, "--sessions", a.sessions],
+                self.tmp / f"emulator-{k}.log"))
             for i in range(first, first + count):
                 self.names.append(f"sim-{i:04d}")
                 self.placement[f"sim-{i:04d}"] = r
             first += count
         return {"routers": n_r, "collector_router": col_router, "vehicle_routers": vehicle_routers,
+                "collectors": n_c, "sessions": a.sessions,
                 "vehicle_procs": n_p, "estimates_per_vehicle": len(template),
                 "live_messages_per_vehicle_s": len({(e["bogie"], e["module"]) for e in template}) + 1}
 
@@ -222,7 +301,6 @@ class Fleet:
         def loop():
             while not self._watch_stop.wait(1.0):
                 self.usage()
-                c = self.collector
                 avail = _mem_available_mb()
                 if avail is not None and avail < 2500:
                     self.collector_killed = (f"every process SIGKILLed by the tool: the machine had {avail:.0f} MB "
@@ -231,19 +309,23 @@ class Fleet:
                         if ch.p.poll() is None:
                             ch.p.kill()
                     return
-                if c is not None and c.p.poll() is None and (c.last_usage or {}).get("rss_mb", 0) > max_rss_mb:
-                    self.collector_killed = (f"collector SIGKILLed by the tool at RSS {c.last_usage['rss_mb']:.0f} MB "
-                                             f"(> --max-collector-rss-mb {max_rss_mb:.0f}): it could not keep up")
-                    c.p.kill()
+                for c in self.collectors:
+                    if c.p.poll() is None and (c.last_usage or {}).get("rss_mb", 0) > max_rss_mb:
+                        self.collector_killed = (f"{c.role} SIGKILLed by the tool at RSS {c.last_usage['rss_mb']:.0f} "
+                                                 f"MB (> --max-collector-rss-mb {max_rss_mb:.0f}): it could not keep up")
+                        c.p.kill()
 
         self.collector_killed = None
         threading.Thread(target=loop, name="watchdog", daemon=True).start()
 
     def children(self) -> list[Child]:
-        return [*self.routers, *([self.collector] if self.collector else []), *self.emus]
+        return [*self.routers, *self.collectors, *self.emus]
 
     def usage(self) -> dict:
-        return {c.role: c.usage() for c in self.children()}
+        out = {c.role: c.usage() for c in self.children()}
+        if self.pg is not None:
+            out["postgresql"] = self.pg.usage()
+        return out
 
     def stop(self) -> dict:
         if getattr(self, "_watch_stop", None) is not None:
@@ -293,15 +375,16 @@ def by_role(cpu: dict) -> dict:
     """Per-process figures summed per role (routers, collector, emulators)."""
     out: dict = {}
     for role, d in cpu.items():
-        group = role.split("-")[0] + ("s" if role != "collector" else "")
+        group = role if role in ("collector", "postgresql") else role.split("-")[0] + "s"
         g = out.setdefault(group, {"cpu_s": 0.0, "cores": 0.0})
         g["cpu_s"] = round(g["cpu_s"] + d["cpu_s"], 2)
         g["cores"] = round(g["cores"] + (d["cores"] or 0.0), 3)
     return out
 
 
-def run(args, tmp: Path, db_url: str) -> dict:
+def run(args, tmp: Path, db_url: str, pg: PgServer | None = None) -> dict:
     f = Fleet(args, tmp, db_url)
+    f.pg = pg
     T = args.phase_timeout_s
     res: dict = {"vehicles": args.vehicles, "burst": args.burst, "hours": args.hours, "day_alarms": args.day_alarms,
                  "db_kind": f.db.kind, "started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -341,7 +424,7 @@ def run(args, tmp: Path, db_url: str) -> dict:
             st["backlog_start"], st["backlog_end"] = a.get("backlog"), b.get("backlog")
             st["backlog_max"] = f.tail.max_backlog(m0, m1 + 2.5)
             st["backlog_growth_per_s"] = round(((b.get("backlog") or 0) - (a.get("backlog") or 0)) / dt, 1)
-            col = st["cpu"].get("collector")
+            col = st["cpu"].get(f.collector.role)  # the first collector's (each decodes every message)
             if col and st["decoded_msgs_per_s"]:
                 st["collector_cpu_us_per_msg"] = round(1e6 * col["cores"] / st["decoded_msgs_per_s"], 1)
         phases["steady"] = st
@@ -370,7 +453,7 @@ def run(args, tmp: Path, db_url: str) -> dict:
             t_kill = time.monotonic()
             got = call_all(f.emus, "burst", T, n=args.outage_alarms)
             time.sleep(max(0.0, args.router_outage_s - (time.monotonic() - t_kill)))
-            r0.start()
+            r0.restart()
             t_back = time.monotonic()
             want = sum(v[0] for v in f.status()["vehicles"].values())
             ok = _wait(lambda: f.stored_total() >= want, T, 0.5)
@@ -381,6 +464,9 @@ def run(args, tmp: Path, db_url: str) -> dict:
             if ok is None:
                 raise PhaseError(f"router outage: {f.stored_total()} of {want} records stored {T:.0f} s after "
                                  "the router came back")
+        # -- 3b collector outage: one of several collectors SIGKILLed, its leases handed over -----------------
+        if args.collector_kill_s > 0 and len(f.collectors) > 1:
+            phases["collector_outage"] = collector_outage(f, args)
         # -- 4 catch-up -----------------------------------------------------------------------------------
         k = args.vehicles if args.catchup_vehicles is None else min(args.catchup_vehicles, args.vehicles)
         if k > 0 and args.hours > 0:
@@ -414,10 +500,11 @@ def run(args, tmp: Path, db_url: str) -> dict:
             cu["mb_per_s"] = round(day_bytes / 1e6 * done / max(day_records, 1) / (m1 - m0), 2)
             cu["records_stored"] = done
             cu["live_during"] = not args.quiet_catchup
-            col = cu["cpu"].get("collector")
+            col = cu["cpu_by_role"].get("collector") or cu["cpu_by_role"].get("collectors")  # all of them
             if col and done:
                 cu["collector_cpu_ms_per_record"] = round(1e3 * col["cpu_s"] / done, 2)
-                live = (st.get("cpu", {}).get("collector") or {}).get("cores")
+                live = ((st.get("cpu_by_role") or {}).get("collector")
+                        or (st.get("cpu_by_role") or {}).get("collectors") or {}).get("cores")
                 if not args.quiet_catchup and live is not None:  # less what the live load costs
                     cu["collector_cpu_ms_per_record_net"] = round(1e3 * (col["cpu_s"] - live * (m1 - m0)) / done, 2)
             phases["catchup"] = cu
@@ -460,12 +547,60 @@ def run(args, tmp: Path, db_url: str) -> dict:
                 g["cpu_s"] = round(g["cpu_s"] + u["cpu_s"], 1)
                 g["peak_rss_mb"] = max(g["peak_rss_mb"], u["peak_rss_mb"])
                 g["n"] += 1
-        try:
-            res["collector"] = json.loads((tmp / "collector.json").read_text())
-        except (OSError, ValueError):
-            pass
+        for c in f.collectors:
+            try:
+                res[c.role] = json.loads((tmp / f"{c.role}.json").read_text())
+            except (OSError, ValueError):
+                pass
         res["load_average_end"] = load_average()
     return res
+
+
+def collector_outage(f: Fleet, args) -> dict:
+    """SIGKILL the collector holding the most vehicle leases; every vehicle raises ``--outage-alarms`` alarms while it is down
+    (the others store them live); measured: the hand-over, i.e. the time from the kill until every
+    vehicle whose lease it held is leased by a surviving collector (read from ``vehicle_leases``
+    every 0.25 s); then it is started again (a new collector id, as a restarted process gets by
+    default) after at least ``--collector-kill-s``, and every outbox record must be stored."""
+    T = args.phase_timeout_s
+    now = time.time()
+    counts = dict(f.db.query("SELECT collector, COUNT(*) FROM vehicle_leases WHERE expires_utc>=? GROUP BY collector",
+                             (now,)))
+    ids = [c.argv[c.argv.index("--collector-id") + 1] for c in f.collectors]
+    k = max(range(len(ids)), key=lambda i: (counts.get(ids[i], 0), i))  # the one holding most leases
+    victim, vid = f.collectors[k], ids[k]
+    held = [v for (v,) in f.db.query("SELECT vehicle FROM vehicle_leases WHERE collector=? AND expires_utc>=?",
+                                     (vid, now))]
+    victim.stop(signal.SIGKILL)
+    t_kill = time.monotonic()
+    got = call_all(f.emus, "burst", T, n=args.outage_alarms)
+    held_set = set(held)
+
+    def handed_over() -> bool:
+        rows = f.db.query("SELECT vehicle, collector, expires_utc FROM vehicle_leases WHERE collector<>?", (vid,))
+        t = time.time()
+        return held_set <= {v for v, c, e in rows if e >= t}
+
+    ho = _wait(handed_over, max(T, 3 * args.lease_s + 30), 0.25) if held else 0.0
+    t_handed = time.monotonic()
+    time.sleep(max(0.0, args.collector_kill_s - (t_handed - t_kill)))
+    new_id = f"{vid}-restarted"
+    victim.restart(f.collector_argv(k, victim.role, new_id))
+    down_s = time.monotonic() - t_kill
+    want = sum(v[0] for v in f.status()["vehicles"].values())
+    ok = _wait(lambda: f.stored_total() >= want, T, 0.5)
+    leases = dict(f.db.query("SELECT collector, COUNT(*) FROM vehicle_leases GROUP BY collector"))
+    out = {"collector": victim.role, "collector_id": vid, "leases_held_at_kill": len(held),
+           "handover_s": None if ho is None else round(ho, 2), "lease_s": args.lease_s,
+           "down_s": round(down_s, 1), "restarted_as": new_id,
+           "alarms_raised_while_down": sum(g["alarms"] for g in got),
+           "all_stored_after_restart_s": None if ok is None else round(ok, 2), "leases_after": leases}
+    if ho is None:
+        raise PhaseError(f"collector outage: {victim.role}'s {len(held)} leases not all handed over")
+    if ok is None:
+        raise PhaseError(f"collector outage: {f.stored_total()} of {want} records stored {T:.0f} s after "
+                         f"{victim.role} came back")
+    return out
 
 
 def _split(names: list[str], emus: list) -> list[list[str]]:
@@ -524,8 +659,10 @@ def results_table(res: dict, argv: list[str]) -> str:
              "    " + " ".join(["python tools/fleet_sim.py", *argv]), "",
              f"{res['vehicles']} vehicles in {res.get('vehicle_procs')} emulator processes on "
              f"{len(res.get('vehicle_routers', []))} router(s), live output every {res.get('publish_interval_s')} s; "
-             f"the collector on another "
-             f"({res.get('routers')} routers in all); database: {res['db_kind']}. "
+             f"{res.get('collectors', 1)} collector(s) on another "
+             f"({res.get('routers')} routers in all); one Zenoh session "
+             f"{'per emulator process' if res.get('sessions') == 'process' else 'per vehicle'}; "
+             f"database: {res['db_kind']}. "
              f"Result: **{'every record stored exactly once' if res.get('ok') else 'NOT OK: ' + str(res.get('error') or 'see the counts')}**.",
              "", "| phase | figure | value |", "|---|---|---|"]
     row = lambda p, k, v: lines.append(f"| {p} | {k} | {v} |")  # noqa: E731
@@ -548,6 +685,14 @@ def results_table(res: dict, argv: list[str]) -> str:
         row("router outage", f"{ro['router']} killed, vehicles on it", _fmt(ro["vehicles_on_it"]))
         row("router outage", "alarms raised while it was down", _fmt(ro["alarms_raised_while_down"]))
         row("router outage", "every record stored after its restart", _fmt(ro["all_stored_after_restart_s"], " s"))
+    co = ph.get("collector_outage")
+    if co:
+        row("collector outage", f"{co['collector']} SIGKILLed, vehicles it held leases of", _fmt(co["leases_held_at_kill"]))
+        row("collector outage", f"lease hand-over to the other collector(s) (lease {co['lease_s']} s)",
+            _fmt(co["handover_s"], " s"))
+        row("collector outage", "alarms raised while it was down", _fmt(co["alarms_raised_while_down"]))
+        row("collector outage", f"down for; every record stored after its restart",
+            f"{co['down_s']} s; {_fmt(co['all_stored_after_restart_s'], ' s')}")
     if cu:
         row("catch-up", "vehicles back at once, records, MB",
             f"{cu['vehicles']}, {cu['records']:,}, {cu['mb']}")
@@ -597,12 +742,20 @@ def main(argv=None) -> int:
     ap.add_argument("--snapshot-interval-s", type=float, default=None, help="default: the config's outbox setting")
     ap.add_argument("--day-alarms", type=int, default=100, help="alarms raised while out of reach")
     ap.add_argument("--page-size", type=int, default=None, help="outbox page size (default: the config's)")
-    ap.add_argument("--db", help="the collector's --db, passed as given (a SQLite path or URL, or postgresql://...); "
+    ap.add_argument("--db", help="the collector's --db, passed as given (a SQLite path or URL, or postgresql://...), "
+                                 "or pgtemp: a throwaway PostgreSQL server of this run (tools/pgtemp.py); "
                                  "default: a SQLite file in a temporary directory")
     ap.add_argument("--poll-s", type=float, default=30.0, help="the collector's discovery period")
     ap.add_argument("--stale-s", type=float, default=None,
                     help="the collector's silence before a catch-up (default: 3 s or 1.5 publish intervals if longer; "
                          "shorter than the interval, every live message would start one)")
+    ap.add_argument("--collectors", type=int, default=1,
+                    help="collector processes sharing the database (several need PostgreSQL: --db pgtemp or a URL)")
+    ap.add_argument("--collector-kill-s", type=float, default=0.0,
+                    help="SIGKILL the collector holding most leases, start it again after at least this long (0: no kill)")
+    ap.add_argument("--lease-s", type=float, default=30.0, help="the collectors' --lease-s")
+    ap.add_argument("--sessions", choices=("process", "vehicle"), default="process",
+                    help="emulated vehicles on one Zenoh session per emulator process (default) or one each")
     ap.add_argument("--collector-args", default="", help="more flags for depot collect (one string)")
     ap.add_argument("--phase-timeout-s", "--timeout-s", type=float, default=600.0, help="give up a phase after this long")
     ap.add_argument("--catchup-timeout-s", type=float, default=None, help="the catch-up's (default: --phase-timeout-s)")
@@ -620,9 +773,22 @@ def main(argv=None) -> int:
             ap.error(f"--{name.replace('_', '-')} must be at least 1")
     if args.stale_s is None:
         args.stale_s = max(3.0, 1.5 * args.publish_interval_s)
+    if args.collectors > 1 and not (args.db or "").startswith(("pgtemp", "postgres")):
+        ap.error("--collectors 2 or more share one database: give --db pgtemp or a postgresql:// URL")
     tmp = Path(tempfile.mkdtemp(prefix="fleet_"))
-    db_url = args.db or str(tmp / "depot.sqlite")
-    res = run(args, tmp, db_url)
+    pg = None
+    if args.db == "pgtemp":
+        try:
+            pg = PgServer()
+        except (RuntimeError, ImportError, OSError) as e:
+            print(f"error: --db pgtemp: {e}", file=sys.stderr)
+            return 2
+    db_url = pg.url if pg else (args.db or str(tmp / "depot.sqlite"))
+    try:
+        res = run(args, tmp, db_url, pg)
+    finally:
+        if pg is not None:
+            pg.stop()
     res["workdir"] = str(tmp)
     ok = (not res.get("error") and res.get("missing") == 0 and res.get("unexpected") == 0
           and res.get("duplicates") == 0 and res.get("burst_stored_s") is not None)
@@ -636,7 +802,7 @@ def main(argv=None) -> int:
 
         replace_between(Path(args.results_page), f"<!-- {args.results_block}:begin -->",
                         f"<!-- {args.results_block}:end -->", results_table(res, argv))
-    if not args.keep and not args.db and ok:
+    if not args.keep and (not args.db or pg is not None) and ok:
         for p in tmp.iterdir():
             p.unlink()
         tmp.rmdir()

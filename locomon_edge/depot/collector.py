@@ -27,8 +27,9 @@ Several collectors on one PostgreSQL database: each stores every live message it
 exactly-once key keeps one row), but catches a vehicle up only while it holds that vehicle's lease
 (``vehicle_leases``: :meth:`~.store.DepotStore.hold_lease`, taken at each catch-up, renewed every
 ``lease_s / 3``, released on a clean stop). A collector that dies hands its vehicles over within
-``lease_s`` (default 30 s) plus the next catch-up trigger of another collector (its discovery poll,
-``poll_s``, at the latest). With SQLite (one collector per file) the lease is always held.
+``lease_s`` plus ``lease_s / 3`` (default 30 + 10 s): every renewal round also looks for leases
+another collector let expire and catches those vehicles up at once (if they are in its share).
+With SQLite (one collector per file) the lease is always held.
 
 Raw windows: after a newly stored ``raised`` event, ``<prefix>/<v>/raw/<seq>?epoch=E`` is fetched
 (retried while the vehicle has not captured it yet). Close requests of the vehicle's current epoch
@@ -132,7 +133,8 @@ class Collector:
         self._threads: list[threading.Thread] = []
         self.stats = {"messages": 0, "malformed": 0, "catchups": 0, "catchup_pages": 0, "catchup_records": 0,
                       "catchup_failures": 0, "raw_fetched": 0, "raw_given_up": 0, "closes_sent": 0,
-                      "epoch_changes": 0, "last_catchup_done": None, "catchups_leased_elsewhere": 0}
+                      "epoch_changes": 0, "last_catchup_done": None, "catchups_leased_elsewhere": 0,
+                      "leases_taken_over": 0}
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -366,8 +368,14 @@ class Collector:
         while not self._stop.wait(self.lease_s / 3.0):
             try:
                 self.store.renew_leases(self.collector_id, self.lease_s)
+                orphans = self.store.expired_leases(self.collector_id)
             except Exception as e:  # noqa: BLE001 - the next round retries
                 log.warning("lease renewal failed: %s", e)
+                continue
+            for v in orphans:  # a dead collector's vehicles: taken over now, not at the next poll
+                if v in self._last_heard or v in self._epoch:  # heard of: in this collector's share
+                    self.stats["leases_taken_over"] += 1
+                    self.request_catchup(v)
 
     def _put(self, key: str, obj: dict) -> None:
         import zenoh

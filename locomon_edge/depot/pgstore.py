@@ -177,6 +177,9 @@ class PostgresStore(QueuedStore):
         now = clock()
         months = {month_of(now), month_of(now + 32 * 86400.0)} - {None}
         self.con.execute("BEGIN")
+        # two collectors starting at once: CREATE TABLE IF NOT EXISTS is not safe against a
+        # concurrent create (one of them fails on the catalog's unique index), so one at a time
+        self.con.execute("SELECT pg_advisory_xact_lock(%s)", (_MIGRATION_LOCK,))
         for table in PARTITIONED:
             for y, m in sorted(months):
                 self._create_partition(table, y, m)
@@ -303,6 +306,15 @@ class PostgresStore(QueuedStore):
         """Give up ``collector``'s leases (a clean stop: the others take over at once)."""
         with self.pool.connection() as con:
             return con.execute("DELETE FROM vehicle_leases WHERE collector=%s", (collector,)).rowcount
+
+    def expired_leases(self, collector: str, now: float | None = None) -> list[str]:
+        """Vehicles whose lease another collector let expire (it died or stopped renewing):
+        ``collector`` then catches them up at once instead of at its next discovery poll."""
+        now = time.time() if now is None else float(now)
+        with self.pool.connection() as con:
+            rows = con.execute("SELECT vehicle FROM vehicle_leases WHERE collector<>%s AND expires_utc < %s "
+                               "ORDER BY vehicle", (collector, now)).fetchall()
+        return [r[0] for r in rows]
 
     def reader(self) -> "PostgresReader":
         return PostgresReader(self.url, pool=None if self.pool.closed else self.pool)

@@ -215,6 +215,7 @@ class DepotStore(Protocol):
     def hold_lease(self, vehicle: str, collector: str, ttl_s: float, now: float | None = None) -> bool: ...
     def renew_leases(self, collector: str, ttl_s: float, now: float | None = None) -> int: ...
     def release_leases(self, collector: str) -> int: ...
+    def expired_leases(self, collector: str, now: float | None = None) -> list[str]: ...
 
 
 class QueuedStore:
@@ -329,6 +330,9 @@ class QueuedStore:
 
     def release_leases(self, collector: str) -> int:
         return 0
+
+    def expired_leases(self, collector: str, now: float | None = None) -> list[str]:
+        return []
 
     def watermarks(self) -> dict[tuple[str, str], int]:
         """{(vehicle, epoch): outbox_next} (read on the caller's thread through its own connection)."""

@@ -1,10 +1,17 @@
-"""One fleet emulator process: a slice of the fleet's :class:`~fleet.vehicles.SimVehicle` s, one
-Zenoh session each, driven by ``tools/fleet_sim.py`` over stdin/stdout.
+"""One fleet emulator process: a slice of the fleet's :class:`~fleet.vehicles.SimVehicle` s, driven
+by ``tools/fleet_sim.py`` over stdin/stdout.
 
     cd tools && python -m fleet.emulator --first 0 --count 250 --connect tcp/127.0.0.1:7447 --template T.json
 
-One Python process cannot serve a thousand sessions on two cores, so the fleet tool splits the
-vehicles across several of these and spreads them across the routers.
+Sessions (``--sessions``): ``process`` (the default) multiplexes every vehicle of the process on ONE
+Zenoh session: each vehicle declares its own key expressions on it (``locomon/<vehicle>/...``:
+outbox and raw-window queryables, acknowledgement and close subscribers, publishers), so the depot
+sees exactly what a session per vehicle would give it. Its callbacks are direct (on zenoh's
+threads) and only hand the work to ``--dispatch-threads`` Python threads, so a process holds a few
+dozen threads whatever its vehicle count. ``vehicle``: one session per vehicle as a real vehicle
+computer has (5 threads a vehicle with plain callbacks, or ``--direct-callbacks``), which stopped
+at about 700 vehicles on this machine (docs/results/fleet.md). A vehicle "out of reach"
+undeclares its interface (its own session, if it has one, is closed).
 
 Protocol: one JSON object a line on stdin (``{"cmd": ..., ...}``), one JSON reply a line on stdout
 (``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``). Commands:
@@ -31,6 +38,7 @@ import json
 import os
 import resource
 import sys
+import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -41,9 +49,56 @@ from fleet.vehicles import SimVehicle
 from locomon_edge.zsession import n_transports, wait_transport
 
 
+class Dispatcher:
+    """Zenoh callbacks of many vehicles served by a few Python threads: the direct callback (on a
+    zenoh thread) only queues the handler and its sample or query, so zenoh's threads are never
+    held by a handler. A query is finalized by the handler (``query.drop()``), not by the callback's
+    return."""
+
+    def __init__(self, threads: int = 4):
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.handled = 0
+        self.failed = 0
+        self._threads = [threading.Thread(target=self._run, name=f"dispatch-{i}", daemon=True)
+                         for i in range(max(1, threads))]
+        for t in self._threads:
+            t.start()
+
+    def wrap(self, fn):
+        from zenoh.handlers import Callback
+
+        put = self._q.put
+        return Callback(lambda x: put((fn, x)), indirect=False)
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            fn, x = item
+            try:
+                fn(x)
+                self.handled += 1
+            except Exception:  # noqa: BLE001 - one bad sample does not stop the vehicles
+                self.failed += 1
+
+    def backlog(self) -> int:
+        return self._q.qsize()
+
+    def close(self) -> None:
+        for _ in self._threads:
+            self._q.put(None)
+        for t in self._threads:
+            t.join(5)
+
+
 class Emulator:
-    def __init__(self, vehicles: list[SimVehicle], connect: list[str]):
+    def __init__(self, vehicles: list[SimVehicle], connect: list[str], shared_session: bool = True,
+                 dispatch_threads: int = 4):
         self.vehicles = vehicles
+        self.shared_session = shared_session
+        self.session = None  # the one session of every vehicle (shared_session)
+        self.dispatcher = Dispatcher(dispatch_threads) if shared_session else None
         self.by_name = {v.vehicle: v for v in vehicles}
         self.endpoints = connect
         self.published = 0
@@ -61,6 +116,19 @@ class Emulator:
     def connect(self, names=None, timeout_s: float = 60.0) -> dict:
         t0 = time.monotonic()
         todo = [v for v in self._pick(names) if v.session is None]
+        if self.shared_session:
+            if self.session is None:
+                from locomon_edge.zsession import open_checked, session_config
+
+                conf = session_config("peer", connect=self.endpoints)
+                conf.insert_json5("transport/shared_memory/enabled", "false")  # see SimVehicle.connect
+                self.session = open_checked(conf)
+            linked = wait_transport(self.session, timeout_s)
+            with self._lock:
+                for v in todo:
+                    v.attach(self.session, self.dispatcher.wrap)
+            n = len(todo) if linked else 0
+            return {"connected": n, "failed": len(todo) - n, "s": round(time.monotonic() - t0, 2)}
 
         def one(v):
             v.connect(self.endpoints)
@@ -138,7 +206,9 @@ class Emulator:
                 "published": self.published, "ticks": self.ticks, "overruns": self.overruns,
                 "queries": sum(v.queries for v in self.vehicles),
                 "connected": sum(v.session is not None for v in self.vehicles),
-                "linked": sum(n_transports(v.session) > 0 for v in self.vehicles if v.session is not None)}
+                "linked": sum(n_transports(v.session) > 0 for v in self.vehicles if v.session is not None),
+                "threads": threading.active_count(), "os_threads": _os_threads(),
+                "dispatch_backlog": self.dispatcher.backlog() if self.dispatcher else 0}
 
     def expected(self) -> dict:
         return {"vehicles": {v.vehicle: {"records": len(v.records), "alarm_seqs": list(v.alarm_seqs)}
@@ -147,9 +217,26 @@ class Emulator:
     def quit(self) -> dict:
         self.ticks_off()
         for v in self.vehicles:
-            v.disconnect()
+            with self._lock:
+                v.disconnect()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        if self.dispatcher is not None:
+            self.dispatcher.close()
         ru = resource.getrusage(resource.RUSAGE_SELF)
         return {"cpu_s": round(ru.ru_utime + ru.ru_stime, 2), "peak_rss_mb": round(ru.ru_maxrss / 1024, 1)}
+
+
+def _os_threads() -> int | None:
+    """Threads of this process (zenoh's included), from /proc."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Threads:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
 
 
 def main(argv=None) -> int:
@@ -162,15 +249,20 @@ def main(argv=None) -> int:
     ap.add_argument("--prefix", default="locomon")
     ap.add_argument("--page-size", type=int, default=200)
     ap.add_argument("--config-hash", default="sim")
+    ap.add_argument("--sessions", choices=("process", "vehicle"), default="process",
+                    help="one Zenoh session for every vehicle of the process (default), or one per vehicle")
+    ap.add_argument("--dispatch-threads", type=int, default=4,
+                    help="Python threads serving the shared session's callbacks (--sessions process)")
     ap.add_argument("--direct-callbacks", action="store_true",
-                    help="zenoh callbacks on zenoh's threads, not a thread each (see SimVehicle.connect)")
+                    help="--sessions vehicle: zenoh callbacks on zenoh's threads, not a thread each")
     args = ap.parse_args(argv)
     template = json.loads(Path(args.template).read_text())
     vehicles = [SimVehicle(args.name_format.format(i), template, args.prefix, page_size=args.page_size,
                            config_hash=args.config_hash, seed=i) for i in range(args.first, args.first + args.count)]
     for v in vehicles:
         v.direct_callbacks = args.direct_callbacks
-    emu = Emulator(vehicles, args.connect)
+    emu = Emulator(vehicles, args.connect, shared_session=args.sessions == "process",
+                   dispatch_threads=args.dispatch_threads)
     handlers = {
         "connect": lambda m: emu.connect(m.get("names"), float(m.get("timeout_s", 60))),
         "ticks": lambda m: (emu.ticks_on(m.get("refresh_every", 10), m.get("period_s", 1.0)) if m.get("on", True)

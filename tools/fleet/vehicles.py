@@ -1,7 +1,8 @@
 """Lightweight simulated vehicles for the depot: the daemon's Zenoh interface without its core
 (the test load of ``tools/fleet_sim.py`` and of the depot tests).
 
-Each :class:`SimVehicle` has its own Zenoh session and speaks exactly what the daemon speaks
+Each :class:`SimVehicle` has its own Zenoh session (or its declarations on one shared by many:
+:meth:`SimVehicle.attach`) and speaks exactly what the daemon speaks
 (``locomon_edge/shell/runtime.py``): estimates per bogie and module and a health heartbeat
 (``publish_tick``), alarm events built by the real :class:`~locomon_edge.diagnosis.alarms.AlarmBook`
 and put into an in-memory outbox with a sequence number *before* they are published
@@ -67,31 +68,47 @@ class SimVehicle:
         self._tick_texts: list[tuple[str, str]] | None = None
         self._snap_text: str | None = None
         self.direct_callbacks = False
+        self._own_session = False
 
     # -- session -------------------------------------------------------------------------------
     def connect(self, connect: list[str], mode: str = "peer", listen: list[str] | None = None) -> None:
-        from zenoh.handlers import Callback
-
+        """A Zenoh session of this vehicle's own (as a real vehicle computer has), its interface declared on it."""
         conf = session_config(mode, listen=listen, connect=connect)
         # no shared-memory segment per session (zenoh's default: 16 MB each in /dev/shm, mapped
         # by the routers too; a thousand of them on one machine took 16 GB)
         conf.insert_json5("transport/shared_memory/enabled", "false")
-        self.session = open_checked(conf)
-        s = self.session
-        # a Python callback handed over as it is gets a thread of its own (5 a vehicle: a thousand
-        # vehicles need 5,000 threads); direct ones run on zenoh's few threads instead, but with
-        # hundreds of sessions a process then answered its outbox queries too late (timeouts)
-        direct = (lambda fn: Callback(fn, indirect=False)) if self.direct_callbacks else (lambda fn: fn)
+        self.attach(open_checked(conf))
+        self._own_session = True
+
+    def attach(self, session, dispatch=None) -> None:
+        """Declare this vehicle's queryables and subscribers on ``session`` (shared with other
+        vehicles when the caller multiplexes them: the key expressions are this vehicle's, so the
+        depot cannot tell). ``dispatch``: how a callback reaches zenoh (a callable wrapping the
+        handler); default a plain Python callback, which zenoh-python serves from a thread of its
+        own (5 threads a vehicle)."""
+        self._own_session = False
+        self.session = session
+        s = session
+        wrap = dispatch or self._default_dispatch()
         self._declared = [
-            s.declare_queryable(self.key(protocol.OUTBOX), direct(self._on_outbox), complete=True),
-            s.declare_queryable(self.key(protocol.RAW + "/*"), direct(self._on_raw), complete=True),
-            s.declare_subscriber(self.key(protocol.OUTBOX_ACK), direct(self._on_ack)),
+            s.declare_queryable(self.key(protocol.OUTBOX), wrap(self._on_outbox), complete=True),
+            s.declare_queryable(self.key(protocol.RAW + "/*"), wrap(self._on_raw), complete=True),
+            s.declare_subscriber(self.key(protocol.OUTBOX_ACK), wrap(self._on_ack)),
             s.declare_subscriber(self.key(protocol.ALARM_ACK),
-                                 direct(lambda smp: self.acks.append(json.loads(smp.payload.to_bytes())))),
-            s.declare_subscriber(self.key(protocol.ALARM_CLOSE), direct(self._on_close)),
+                                 wrap(lambda smp: self.acks.append(json.loads(smp.payload.to_bytes())))),
+            s.declare_subscriber(self.key(protocol.ALARM_CLOSE), wrap(self._on_close)),
         ]
 
+    def _default_dispatch(self):
+        from zenoh.handlers import Callback
+
+        # direct callbacks run on zenoh's few threads; with hundreds of sessions a process then
+        # answered its outbox queries too late (timeouts), so they are opt-in
+        return (lambda fn: Callback(fn, indirect=False)) if self.direct_callbacks else (lambda fn: fn)
+
     def disconnect(self) -> None:
+        """Undeclare this vehicle's interface (it is out of reach); its own session is closed, a
+        shared one stays open for the other vehicles."""
         for d in reversed(self._declared):
             try:
                 d.undeclare()
@@ -99,7 +116,8 @@ class SimVehicle:
                 pass
         self._declared, self._pubs = [], {}
         if self.session is not None:
-            self.session.close()
+            if self._own_session:
+                self.session.close()
             self.session = None
 
     def key(self, suffix: str) -> str:
