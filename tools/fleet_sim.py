@@ -790,6 +790,7 @@ def main(argv=None) -> int:
         if pg is not None:
             pg.stop()
     res["workdir"] = str(tmp)
+    res["argv"] = argv
     ok = (not res.get("error") and res.get("missing") == 0 and res.get("unexpected") == 0
           and res.get("duplicates") == 0 and res.get("burst_stored_s") is not None)
     res["ok"] = bool(ok)

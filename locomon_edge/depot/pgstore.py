@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 PARTITIONED = {"estimates": "utc", "health": "utc", "raw_windows": "received_utc"}  # table: its time column
 _MIGRATION_LOCK = 0x4C4F434F  # pg_advisory_xact_lock key of the migrations ("LOCO")
+_WRITER_LOCK = 0x57524954  # pg_advisory_xact_lock key of the collectors' write transactions ("WRIT")
 _LATEST_COLS = ("utc", "sample_index", "estimate", "std", "reference", "ratio", "settled", "identifiable", "frozen")
 _PART_NAME = re.compile(r"^(?P<table>[a-z_]+)_y(?P<y>\d{4})m(?P<m>\d{2})$")
 YEAR_MIN, YEAR_MAX = 2001, 2100  # a partition per month of these years; other times: DEFAULT
@@ -187,6 +188,16 @@ class PostgresStore(QueuedStore):
         self._init_queue(live_estimate_interval_s, health_interval_s, on_new_alarm, clock)
 
     # -- dialect hooks -------------------------------------------------------------------------
+    def _begin(self) -> None:
+        """BEGIN, then wait for the other collectors' write transactions to end: several
+        collectors store the same live messages in different orders, and two batches updating
+        the same vehicle rows and inserting the same (vehicle, epoch, seq) keys in opposite orders
+        deadlock (PostgreSQL then aborts one batch after ``deadlock_timeout``, every op of it lost).
+        One writer transaction at a time across the database costs little: they share the server's
+        disk and CPU anyway, and a batch holds the lock for milliseconds to a second."""
+        self.con.execute("BEGIN")
+        self.con.execute("SELECT pg_advisory_xact_lock(%s)", (_WRITER_LOCK,))
+
     def _sql(self, sql: str) -> str:
         return pg_sql(sql)
 

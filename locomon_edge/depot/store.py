@@ -266,6 +266,10 @@ class QueuedStore:
     def _drop_pending(self) -> None:
         """An op failed: forget rows it buffered."""
 
+    def _begin(self) -> None:
+        """Open the writer's transaction (one per batch of queued ops)."""
+        self._x("BEGIN")
+
     def _after_failure(self) -> None:
         """A transaction failed (rolled back): forget what it wrote."""
         self._epochs_known.clear()
@@ -366,7 +370,7 @@ class QueuedStore:
                     break
             waiters, stop, new_alarms = [], False, []
             try:
-                self._x("BEGIN")
+                self._begin()
                 for op, args in items:
                     if op == "_flush":
                         waiters.append(args[0])
