@@ -23,8 +23,11 @@ periodic discovery query ``<prefix>/*/outbox?from=<huge>`` (every ``poll_s``; th
 the snapshots, which only travel through the outbox). Workers run catch-ups of different vehicles
 in parallel, one at a time per vehicle.
 
-Several collectors on one PostgreSQL database: each stores every live message it hears (the
-exactly-once key keeps one row), but catches a vehicle up only while it holds that vehicle's lease
+Several collectors on one PostgreSQL database: each stores every live alarm message it hears (the
+exactly-once key keeps one row; an alarm reaches the database through whichever collector is
+quicker), but a vehicle's live estimates and health only while no other collector holds its lease
+(they are dropped before decoding: the holder stores them, so the database and the collectors do
+that work once, not once per collector), and catches a vehicle up only while it holds that vehicle's lease
 (``vehicle_leases``: :meth:`~.store.DepotStore.hold_lease`, taken at each catch-up, renewed every
 ``lease_s / 3``, released on a clean stop). A collector that dies hands its vehicles over within
 ``lease_s`` plus ``lease_s / 3`` (default 30 + 10 s): every renewal round also looks for leases
@@ -128,13 +131,14 @@ class Collector:
         self._mark: dict[tuple[str, str], int] = store.watermarks()  # (v, epoch) -> outbox_next
         self._epoch: dict[str, str] = store.current_epochs()  # v -> the epoch it was last heard in
         self._raw_pending: dict[tuple[str, str, int], list] = {}  # (v, epoch, seq) -> [due, tries]
+        self._leased_elsewhere: set[str] = set()  # another collector held the lease at our last try
         self._stop = threading.Event()
         self._sub = None
         self._threads: list[threading.Thread] = []
         self.stats = {"messages": 0, "malformed": 0, "catchups": 0, "catchup_pages": 0, "catchup_records": 0,
                       "catchup_failures": 0, "raw_fetched": 0, "raw_given_up": 0, "closes_sent": 0,
                       "epoch_changes": 0, "last_catchup_done": None, "catchups_leased_elsewhere": 0,
-                      "leases_taken_over": 0}
+                      "leases_taken_over": 0, "live_left_to_lease_holder": 0}
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -173,6 +177,10 @@ class Collector:
         vehicle, suffix = got
         if suffix in (protocol.OUTBOX_ACK, protocol.ALARM_ACK, protocol.ALARM_CLOSE):
             return  # commands to the vehicle (ours or the cab's)
+        if vehicle in self._leased_elsewhere and suffix != protocol.ALARM_EVENTS:
+            self.stats["live_left_to_lease_holder"] += 1
+            self._last_heard[vehicle] = now  # heard: silence is what starts a catch-up, and it was not silent
+            return
         self.stats["messages"] += 1
         try:
             payload = json.loads(sample.payload.to_bytes())
@@ -241,7 +249,9 @@ class Collector:
         try:
             if not self.store.hold_lease(vehicle, self.collector_id, self.lease_s):
                 self.stats["catchups_leased_elsewhere"] += 1  # another collector catches it up
+                self._leased_elsewhere.add(vehicle)  # and stores its live estimates and health
                 return
+            self._leased_elsewhere.discard(vehicle)
             self._resend_closes(vehicle)
             while not self._stop.is_set():
                 self.catch_up(vehicle)
