@@ -7,11 +7,18 @@
 
 Processes (each its own, all on 127.0.0.1): ``--routers`` Zenoh routers (``locomon-edge depot
 router``), router *i* connecting to every router before it (explicit endpoints, scouting and
-gossip off); the collector (``depot collect --connect`` the last router, ``--db`` passed as
-given); ``--vehicle-procs`` emulator processes (``tools/fleet/emulator.py``: the light vehicles
-of :mod:`fleet.vehicles`, one Zenoh session each) spread over the other routers (all on the one
-router when ``--routers 1``). Vehicles and the collector are never on the same router when there
+gossip off); ``--collectors`` collectors (``depot collect --connect`` the last router, ``--db``
+passed as given, or ``pgtemp``: a throwaway PostgreSQL server of this run; several collectors
+need PostgreSQL and share it through the vehicle leases); ``--vehicle-procs`` emulator processes
+(``tools/fleet/emulator.py``: the light vehicles of :mod:`fleet.vehicles`, one Zenoh session per
+process, or per vehicle with ``--sessions vehicle``) spread over the other routers (all on the one
+router when ``--routers 1``). Vehicles and the collectors are never on the same router when there
 are two or more, so every sample, query and acknowledgement crosses the mesh.
+
+A collector outage (``--collector-kill-s S`` > 0, two or more collectors) follows the router
+outage: the collector holding most leases is SIGKILLed, the vehicles raise ``--outage-alarms``
+alarms, the hand-over is timed (until a surviving collector holds each of its leases), and it is
+started again under a new id after at least S seconds.
 
 Phases, each bounded by ``--phase-timeout-s``:
 

@@ -16,8 +16,9 @@ undeclares its interface (its own session, if it has one, is closed).
 Protocol: one JSON object a line on stdin (``{"cmd": ..., ...}``), one JSON reply a line on stdout
 (``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``). Commands:
 
-- ``connect`` (``names``: a subset, default all): open the sessions (a few threads), wait for a
-  transport each; replies ``connected``, ``failed``, ``s``.
+- ``connect`` (``names``: a subset, default all): open the process's session (once) and declare
+  those vehicles on it, or open their own sessions (``--sessions vehicle``), and wait for a
+  transport; replies ``connected``, ``failed``, ``s``.
 - ``ticks`` (``on``, ``refresh_every``, ``period_s``): start / stop the live output of every
   connected vehicle every ``period_s`` (the daemon's ``publish_interval_ms``; default 1 s), each
   vehicle at its own phase in the period (a real fleet's vehicles are not in step);
