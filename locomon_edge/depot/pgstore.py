@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 PARTITIONED = {"estimates": "utc", "health": "utc", "raw_windows": "received_utc"}  # table: its time column
 _MIGRATION_LOCK = 0x4C4F434F  # pg_advisory_xact_lock key of the migrations ("LOCO")
+_WRITER_LOCK = 0x57524954  # pg_advisory_xact_lock key of the collectors' write transactions ("WRIT")
 _LATEST_COLS = ("utc", "sample_index", "estimate", "std", "reference", "ratio", "settled", "identifiable", "frozen")
 _PART_NAME = re.compile(r"^(?P<table>[a-z_]+)_y(?P<y>\d{4})m(?P<m>\d{2})$")
 YEAR_MIN, YEAR_MAX = 2001, 2100  # a partition per month of these years; other times: DEFAULT
@@ -177,6 +178,9 @@ class PostgresStore(QueuedStore):
         now = clock()
         months = {month_of(now), month_of(now + 32 * 86400.0)} - {None}
         self.con.execute("BEGIN")
+        # two collectors starting at once: CREATE TABLE IF NOT EXISTS is not safe against a
+        # concurrent create (one of them fails on the catalog's unique index), so one at a time
+        self.con.execute("SELECT pg_advisory_xact_lock(%s)", (_MIGRATION_LOCK,))
         for table in PARTITIONED:
             for y, m in sorted(months):
                 self._create_partition(table, y, m)
@@ -184,6 +188,16 @@ class PostgresStore(QueuedStore):
         self._init_queue(live_estimate_interval_s, health_interval_s, on_new_alarm, clock)
 
     # -- dialect hooks -------------------------------------------------------------------------
+    def _begin(self) -> None:
+        """BEGIN, then wait for the other collectors' write transactions to end: several
+        collectors store the same live messages in different orders, and two batches updating
+        the same vehicle rows and inserting the same (vehicle, epoch, seq) keys in opposite orders
+        deadlock (PostgreSQL then aborts one batch after ``deadlock_timeout``, every op of it lost).
+        One writer transaction at a time across the database costs little: they share the server's
+        disk and CPU anyway, and a batch holds the lock for milliseconds to a second."""
+        self.con.execute("BEGIN")
+        self.con.execute("SELECT pg_advisory_xact_lock(%s)", (_WRITER_LOCK,))
+
     def _sql(self, sql: str) -> str:
         return pg_sql(sql)
 
@@ -303,6 +317,15 @@ class PostgresStore(QueuedStore):
         """Give up ``collector``'s leases (a clean stop: the others take over at once)."""
         with self.pool.connection() as con:
             return con.execute("DELETE FROM vehicle_leases WHERE collector=%s", (collector,)).rowcount
+
+    def expired_leases(self, collector: str, now: float | None = None) -> list[str]:
+        """Vehicles whose lease another collector let expire (it died or stopped renewing):
+        ``collector`` then catches them up at once instead of at its next discovery poll."""
+        now = time.time() if now is None else float(now)
+        with self.pool.connection() as con:
+            rows = con.execute("SELECT vehicle FROM vehicle_leases WHERE collector<>%s AND expires_utc < %s "
+                               "ORDER BY vehicle", (collector, now)).fetchall()
+        return [r[0] for r in rows]
 
     def reader(self) -> "PostgresReader":
         return PostgresReader(self.url, pool=None if self.pool.closed else self.pool)

@@ -215,6 +215,7 @@ class DepotStore(Protocol):
     def hold_lease(self, vehicle: str, collector: str, ttl_s: float, now: float | None = None) -> bool: ...
     def renew_leases(self, collector: str, ttl_s: float, now: float | None = None) -> int: ...
     def release_leases(self, collector: str) -> int: ...
+    def expired_leases(self, collector: str, now: float | None = None) -> list[str]: ...
 
 
 class QueuedStore:
@@ -264,6 +265,10 @@ class QueuedStore:
 
     def _drop_pending(self) -> None:
         """An op failed: forget rows it buffered."""
+
+    def _begin(self) -> None:
+        """Open the writer's transaction (one per batch of queued ops)."""
+        self._x("BEGIN")
 
     def _after_failure(self) -> None:
         """A transaction failed (rolled back): forget what it wrote."""
@@ -330,6 +335,9 @@ class QueuedStore:
     def release_leases(self, collector: str) -> int:
         return 0
 
+    def expired_leases(self, collector: str, now: float | None = None) -> list[str]:
+        return []
+
     def watermarks(self) -> dict[tuple[str, str], int]:
         """{(vehicle, epoch): outbox_next} (read on the caller's thread through its own connection)."""
         with self.reader() as r:
@@ -362,7 +370,7 @@ class QueuedStore:
                     break
             waiters, stop, new_alarms = [], False, []
             try:
-                self._x("BEGIN")
+                self._begin()
                 for op, args in items:
                     if op == "_flush":
                         waiters.append(args[0])
