@@ -336,7 +336,7 @@ estimator:
   # what the data resolve, online, from each module's information (docs/estimation.md, "Near-dependence"):
   max_error_gain: 50.0                  # an equation error of 0.1 % of the output may move a value by at most 5 % of its reference
   max_variance_inflation: 100.0         # 1 / (1 - R^2) of a column on the module's others (R^2 = 0.99)
-  settled_std_relative: 0.05            # settled only once the honest std is within 5 % of the reference
+  settled_std_relative: 0.10            # settled only once the honest std is within 10 % of the reference
   tracking:                             # follow a change that starts in service (short-memory twin + change test)
     enabled: false                      # false: the paper's growing memory only
     short_memory_s: 10.0

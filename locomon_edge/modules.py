@@ -106,7 +106,7 @@ class EstimatorSettings:
     # of its reference
     max_error_gain: float = 50.0
     max_variance_inflation: float = 100.0
-    settled_std_relative: float = 0.05
+    settled_std_relative: float = 0.10
 
 
 @dataclass(frozen=True)

@@ -594,8 +594,7 @@ class MonitoringCore:
                 continue
             U, denom, single = self._row_weights(m)
             P = m.rls.P
-            kappa, vif = np.empty(U.shape[0]), np.empty(U.shape[0])
-            ck.online_row_stats(m.rls.J, m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info, P, m.rls.theta, U, kappa, vif)
+            kappa, vif = self._online_stats(m, U, P)
             flag_arr = (kappa > es.max_error_gain) | (vif > es.max_variance_inflation)
             corr = posterior_correlation(P) if flag_arr.any() else None
             partner = best_partner(corr) if corr is not None else None
@@ -610,6 +609,30 @@ class MonitoringCore:
                                                                      float(kappa[r]), float(vif[r]))
                 if d["settled"]:
                     d["settled"] = bool(d["resolvable"] and d["std"] <= std_lim[r])
+
+    def warm_up_kernels(self) -> None:
+        """Compile (or load from the numba cache) the kernel that :meth:`estimates` calls only once
+        a module has used data (the online judgement), on the first plain module's own arrays, so
+        that the argument types are those of the live call (``locomon-edge prime-cache`` runs this:
+        the daemon never compiles it while it monitors)."""
+        for m in self.modules:
+            if isinstance(m.rls, TrackingRLS):
+                continue
+            U, _, _ = self._row_weights(m)
+            self._online_stats(m, U, m.rls.P)
+            return
+
+    @staticmethod
+    def _online_stats(m: ModuleRuntime, U: np.ndarray, P) -> tuple[np.ndarray, np.ndarray]:
+        """(kappa, VIF) per row of module m (:func:`~.fused_kernel.online_row_stats`). The RLS's
+        arrays are passed as fresh writable C-contiguous copies (n <= 22: a few hundred
+        doubles), so the kernel has one signature whatever views the estimator hands out."""
+        kappa, vif = np.empty(U.shape[0]), np.empty(U.shape[0])
+        ck.online_row_stats(np.array(m.rls.J, np.float64), np.array(m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info,
+                                                                    np.float64),
+                            np.array(P, np.float64), np.array(m.rls.theta, np.float64),
+                            np.ascontiguousarray(U, np.float64), kappa, vif)
+        return kappa, vif
 
     def _unresolved_reason(self, m: ModuleRuntime, P, corr, j: int, partner, kappa: float, vif: float) -> str:
         """The text of a row the data do not resolve (see :meth:`_judge_online`)."""

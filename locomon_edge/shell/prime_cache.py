@@ -154,6 +154,9 @@ def kernel_groups(daemon, replay: bool) -> list[tuple[str, Callable[[], None]]]:
         probe = stepped()
         probe.estimates()
         probe.diagnose()
+        warm = getattr(probe.core, "warm_up_kernels", None)  # a core from core_factory may have none
+        if warm is not None:
+            warm()
 
     def raw() -> None:
         ring = RawRing(daemon.n_channels, 8, daemon._scale)

@@ -116,7 +116,7 @@ def test_estimates_without_data_are_null_with_the_missing_sensor_named(rec_run, 
     for name in ("Kpz1", "Ksz_mean"):
         x = e[("A", "vertical", name)]
         assert x["estimate"] is None and x["std"] is None, x
-        assert x["reason"] == "frozen: sensor A.frame_FR.z missing", x
+        assert x["reason"] == "unavailable: channel A.frame_FR.z missing", x
         assert x["settling_time_s"] is None and not x["settled"]
     x = e[("B", "vertical", "Kpz1")]  # the other bogie is unaffected: a value, no reason
     assert isinstance(x["estimate"], float) and x["estimate"] != 0.0 and x["reason"] is None
