@@ -38,7 +38,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-from _results import RESULTS_DIR, replace_between  # noqa: E402
+from _results import RESULTS_DIR, cpu_model, replace_between  # noqa: E402
 
 BEGIN = "<!-- accuracy-table:begin -->"
 END = "<!-- accuracy-table:end -->"
@@ -415,14 +415,7 @@ def machine_and_load() -> str:
     import os
     import platform
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return (f"machine {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
             f"1-min load {load:.2f} at the end, generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
@@ -508,16 +501,6 @@ def summarise_speeds(res: dict) -> str:
     return "\n".join(lines)
 
 
-def _cpu_name() -> str | None:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        return None
-    return None
-
-
 def main_speeds(work: Path, duration_s: float | None, reuse: bool, page: Path | None, json_out: Path) -> int:
     import datetime
     import os
@@ -527,7 +510,7 @@ def main_speeds(work: Path, duration_s: float | None, reuse: bool, page: Path | 
     load = os.getloadavg()[0]
     res = speed_sweep(work, duration_s, reuse)
     res["total_s"] = time.perf_counter() - t0
-    res["machine"] = f"{_cpu_name() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    res["machine"] = f"{cpu_model(platform.machine())}, {os.cpu_count()} cores, Python {platform.python_version()}"
     res["date"] = datetime.date.today().isoformat()
     res["load"] = f"{load:.1f}"
     table = summarise_speeds(res)

@@ -49,15 +49,9 @@ def load_average() -> list[float]:
 
 
 def machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} logical CPUs"
+    from _results import cpu_model  # tools/, beside this package
+
+    return f"{cpu_model('unknown CPU')}, {os.cpu_count()} logical CPUs"
 
 
 class FleetDB:
