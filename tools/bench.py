@@ -625,33 +625,30 @@ def unit_nice(unit: Path = UNIT_FILE) -> int:
 
 
 class BusyLoad:
-    """``procs`` busy processes (LOAD_SCRIPT) for at most ``limit_s`` each, stopped on exit;
-    their CPU seconds (children's rusage) in :attr:`cpu_s`."""
+    """``procs`` busy processes (LOAD_SCRIPT) from :meth:`start` to :meth:`stop` (each ending itself
+    after ``limit_s`` at the latest); :meth:`cpu_share` the cores they used meanwhile."""
 
     def __init__(self, procs: int, limit_s: float):
         self.procs, self.limit_s = procs, limit_s
         self.children: list[subprocess.Popen] = []
-        self.cpu_s = 0.0
 
-    def __enter__(self):
+    def start(self) -> None:
         for _ in range(self.procs):
             self.children.append(subprocess.Popen([PY, "-c", LOAD_SCRIPT, str(self.limit_s)],
                                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         self.t0 = time.monotonic()
         self.cpu0 = sum(proc_cpu_s(c.pid) for c in self.children if c.poll() is None)
-        return self
 
     def cpu_share(self) -> float:
         """Cores the load has used since it started (its processes' CPU s / wall s)."""
         cpu = sum(proc_cpu_s(c.pid) for c in self.children if c.poll() is None)
         return (cpu - self.cpu0) / max(time.monotonic() - self.t0, 1e-9)
 
-    def __exit__(self, *exc):
+    def stop(self) -> None:
         for c in self.children:
             if c.poll() is None:
                 c.kill()
             c.wait(10)
-        return False
 
 
 def _daemon_preexec(nice: int):
@@ -694,7 +691,7 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
             out["start_to_first_estimate_cpu_s"] = proc_cpu_s(proc.pid)
             out["daemon_nice"] = _proc_nice(proc.pid)
             out["daemon_nice_unit"] = nice
-            load.__enter__()
+            load.start()
             time.sleep(1.0)  # the load running before the window opens
             c0, w0, th0 = proc_cpu_s(proc.pid), time.monotonic(), proc_thread_cpu_s(proc.pid)
             end = w0 + run_s
@@ -714,7 +711,7 @@ def bench_daemon(blf: Path, run_s: float, work: Path) -> dict:
             out["daemon_cpu_pct_other_threads"] = out["daemon_cpu_pct"] - out["daemon_cpu_pct_main_thread"]
             out["daemon_window_s"] = w1 - w0
         finally:
-            load.__exit__(None, None, None)
+            load.stop()
             rc = _stop(proc)
         out["daemon_exit_code"] = rc
         time.sleep(0.5)  # the final health message

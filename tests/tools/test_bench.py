@@ -10,6 +10,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -389,3 +390,21 @@ def test_cost_config_stretches_only_the_heartbeat(tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "CONFIG", bare)
     with pytest.raises(RuntimeError, match="no daemon.health_interval_ms line"):
         bench.cost_config(tmp_path / "w2")
+
+
+def test_busy_load_runs_until_stopped_and_the_daemon_gets_the_units_nice(tmp_path):
+    assert bench.unit_nice() == -10  # the shipped unit's Nice=, which the daemon stage applies
+    bare = tmp_path / "bare.service"
+    bare.write_text("[Service]\nExecStart=/bin/true\n")
+    assert bench.unit_nice(bare) == 0
+    load = bench.BusyLoad(1, 60.0)
+    load.start()
+    try:
+        deadline = time.monotonic() + 30.0
+        while load.cpu_share() <= 0.0 and time.monotonic() < deadline:  # CPU counted in clock ticks
+            time.sleep(0.1)
+        assert load.cpu_share() > 0.0
+        assert all(c.poll() is None for c in load.children)
+    finally:
+        load.stop()
+    assert load.children and all(c.poll() is not None for c in load.children)
