@@ -628,10 +628,9 @@ class MonitoringCore:
         arrays are passed as fresh writable C-contiguous copies (n <= 22: a few hundred
         doubles), so the kernel has one signature whatever views the estimator hands out."""
         kappa, vif = np.empty(U.shape[0]), np.empty(U.shape[0])
-        ck.online_row_stats(np.array(m.rls.J, np.float64), np.array(m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info,
-                                                                    np.float64),
-                            np.array(P, np.float64), np.array(m.rls.theta, np.float64),
-                            np.ascontiguousarray(U, np.float64), kappa, vif)
+        prior = m.rls.stats[RLS_PRIOR_W] * m.rls.prior_info  # a new array already
+        ck.online_row_stats(np.array(m.rls.J, np.float64), prior, np.array(P, np.float64),
+                            np.array(m.rls.theta, np.float64), np.ascontiguousarray(U, np.float64), kappa, vif)
         return kappa, vif
 
     def _unresolved_reason(self, m: ModuleRuntime, P, corr, j: int, partner, kappa: float, vif: float) -> str:
